@@ -1,0 +1,122 @@
+"""Robot parameters of the two-wheeled inverted pendulum (TWIP), as an immutable pytree.
+
+Notation follows the paper (Table 1 and 2); units are SI throughout.
+
+=================  ========  ==========================================================
+field              symbol    meaning
+=================  ========  ==========================================================
+``m_body``         m_B       pendulum (chassis) mass, kg
+``m_wheel``        m_W       mass of *each* wheel, kg
+``l``              l         axle-to-COM distance of the pendulum, m
+``l_imu``          l_IMU     axle-to-IMU distance along the pendulum axis, m
+``r``              r         wheel radius, m
+``wheel_acc_max``  ω̇_max     maximum wheel angular acceleration (actuator capacity), rad/s²
+``I_pitch``        I_2       pendulum inertia about its COM, pitch axis, kg·m²
+``I_roll``         I_1       pendulum inertia about its COM, roll axis, kg·m²
+``I_yaw``          I_3       pendulum inertia about its COM, yaw (body-vertical) axis, kg·m²
+``J_wheel``        J_W       spin inertia of *each* wheel incl. reflected rotor, kg·m²
+``K_wheel``        -         diametral inertia of each wheel, kg·m²
+``track``          d         distance between the two wheel contact points, m
+``torque_max``     -         motor torque limit of *each* wheel, N·m
+``g``              g         gravitational acceleration, m/s²
+=================  ========  ==========================================================
+
+The paper gives only m_B, m_W, l, l_IMU, r and ω̇_max (Table 2). The other values are physically
+reasoned defaults for a 22 kg, 0.127 m-wheel research TWIP:
+
+* ``I_pitch = 0.35``: the pendulum as a uniform 0.45 m x 0.20 m box, m(h² + w²)/12 = 0.36.
+* ``I_roll = 0.53``, ``I_yaw = 0.29``: the same box, 0.40 m wide.
+* ``J_wheel = 0.082``: a 2.2 kg wheel with its mass near the rim (≈0.02) plus a 1e-4 kg·m² motor
+  rotor seen through a 25:1 gearbox (≈0.06). It is chosen so that the free-spin acceleration at
+  the torque limit, ``torque_max / J_wheel = 183`` rad/s², equals the paper's ω̇_max.
+* ``K_wheel = 0.01``: m_W r²/4 for the wheel, plus a little for the tyre.
+* ``track = 0.44`` m and ``torque_max = 15`` N·m per wheel (a 200 W hub drive with gearbox).
+
+Sign conventions: pitch θ is positive for a forward lean; wheel angles and torques are positive
+when they roll the robot forward; yaw ψ is counter-clockwise seen from above.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+from twipjax.jsonio import check_document, finite_float
+
+ROBOT_SCHEMA = "twipjax.robot"
+ROBOT_SCHEMA_VERSION = 1
+
+
+class RobotParams(NamedTuple):
+    """Physical parameters of a TWIP; every leaf is a scalar, SI units (see module docstring)."""
+
+    m_body: Any = 17.6
+    m_wheel: Any = 2.2
+    l: Any = 0.172
+    l_imu: Any = 0.300
+    r: Any = 0.127
+    wheel_acc_max: Any = 183.3
+    I_pitch: Any = 0.35
+    I_roll: Any = 0.53
+    I_yaw: Any = 0.29
+    J_wheel: Any = 0.082
+    K_wheel: Any = 0.01
+    track: Any = 0.44
+    torque_max: Any = 15.0
+    g: Any = 9.81
+
+
+_POSITIVE = tuple(RobotParams._fields)
+
+
+def paper_robot(**overrides) -> RobotParams:
+    """The robot of the paper's Table 2, with the documented defaults for everything else."""
+    return validate_robot(RobotParams()._replace(**overrides))
+
+
+def validate_robot(params: RobotParams) -> RobotParams:
+    """Check a concrete ``RobotParams`` before any jit; raise ``ValueError`` naming the field.
+
+    Every field must be a finite, strictly positive real number (masses, lengths, inertias, limits
+    and g). Returns the parameters with every leaf converted to a Python float.
+    """
+    if not isinstance(params, RobotParams):
+        raise ValueError(f"expected RobotParams, got {type(params).__name__}")
+    values = {}
+    for name in RobotParams._fields:
+        raw = getattr(params, name)
+        try:
+            value = float(raw)
+        except (TypeError, ValueError):
+            raise ValueError(f"robot field {name!r}: expected a real scalar, got {raw!r}") from None
+        if not math.isfinite(value):
+            raise ValueError(f"robot field {name!r}: must be finite, got {value}")
+        if name in _POSITIVE and value <= 0:
+            raise ValueError(f"robot field {name!r}: must be > 0, got {value}")
+        values[name] = value
+    return RobotParams(**values)
+
+
+def robot_to_dict(params: RobotParams) -> dict:
+    """A JSON-ready document ``{"schema", "version", "params": {...}}``."""
+    params = validate_robot(params)
+    return {
+        "schema": ROBOT_SCHEMA,
+        "version": ROBOT_SCHEMA_VERSION,
+        "params": dict(params._asdict()),
+    }
+
+
+def robot_from_dict(doc: Any) -> RobotParams:
+    """Parse and validate a robot document; every field of ``RobotParams`` is required."""
+    check_document(doc, ROBOT_SCHEMA, ROBOT_SCHEMA_VERSION)
+    fields = doc.get("params")
+    if not isinstance(fields, dict):
+        raise ValueError("field 'params': expected an object of robot parameters")
+    unknown = sorted(set(fields) - set(RobotParams._fields))
+    if unknown:
+        raise ValueError(f"robot field {unknown[0]!r}: unknown field")
+    missing = [n for n in RobotParams._fields if n not in fields]
+    if missing:
+        raise ValueError(f"robot field {missing[0]!r}: missing")
+    return validate_robot(RobotParams(**{n: finite_float(fields[n], n) for n in fields}))

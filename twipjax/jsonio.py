@@ -1,0 +1,93 @@
+"""Versioned JSON documents: the one file format twipjax reads and writes (never pickle).
+
+Every document is an object ``{"schema": NAME, "version": INT, ...}``. :func:`check_document`
+validates the header before any field is read, and :func:`atomic_write_json` writes through a
+temporary file and ``os.replace`` so that a crash never leaves a half-written file. This module is
+the only place in the package that touches the file system; it is host-side code, like MJX's
+``io.py``, and never runs under ``jit``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+
+def check_document(doc: Any, schema: str, version: int) -> dict:
+    """Raise ``ValueError`` unless ``doc`` is a dict with this schema name and version."""
+    if not isinstance(doc, dict):
+        raise ValueError(f"{schema}: expected a JSON object, got {type(doc).__name__}")
+    if doc.get("schema") != schema:
+        raise ValueError(f"field 'schema': expected {schema!r}, got {doc.get('schema')!r}")
+    if doc.get("version") != version:
+        raise ValueError(
+            f"field 'version': {schema} schema version {doc.get('version')!r} is not supported "
+            f"(this twipjax reads version {version})"
+        )
+    return doc
+
+
+def finite_float(value: Any, name: str) -> float:
+    """``float(value)``, or ``ValueError`` naming ``name`` if it is not a finite real number."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ValueError(f"field {name!r}: expected a number, got {type(value).__name__}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"field {name!r}: must be finite, got {value}")
+    return value
+
+
+def _default(obj):
+    try:
+        import numpy as np
+
+        if isinstance(obj, np.ndarray):
+            return obj.tolist()
+        if isinstance(obj, np.generic):
+            return obj.item()
+    except ImportError:  # pragma: no cover
+        pass
+    if hasattr(obj, "tolist"):
+        return obj.tolist()
+    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
+
+
+def dumps(doc: dict) -> str:
+    """Serialise ``doc`` (numpy and JAX arrays become lists). NaN/inf are refused."""
+    return json.dumps(doc, indent=2, sort_keys=False, default=_default, allow_nan=False) + "\n"
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically (temporary file in the same folder, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def atomic_write_json(path: str | os.PathLike, doc: dict) -> Path:
+    """Serialise ``doc`` with :func:`dumps` and write it atomically."""
+    return atomic_write_text(path, dumps(doc))
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    """Parse a JSON file; a syntax error becomes a ``ValueError`` that names the file."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: malformed JSON ({e})") from e
