@@ -4,6 +4,7 @@ import math
 import jax.numpy as jnp
 import pytest
 
+from twipjax.dynamics import linear
 from twipjax.dynamics.params import (
     RobotParams,
     paper_robot,
@@ -18,8 +19,9 @@ def test_paper_robot_matches_table_2():
     p = paper_robot()
     assert (p.m_body, p.m_wheel, p.l, p.l_imu, p.r, p.wheel_acc_max) == (
         17.6, 2.2, 0.172, 0.300, 0.127, 183.3)
-    # documented consistency: free-spin acceleration at the torque limit is the paper's ω̇_max
-    assert p.torque_max / p.J_wheel == pytest.approx(p.wheel_acc_max, rel=0.01)
+    # documented consistency: ω̇_max is the rolling wheel acceleration at full torque from rest
+    c = linear.coefficients(p)
+    assert 2 * p.torque_max * c.c3 / (c.c1 * p.r) == pytest.approx(p.wheel_acc_max, rel=0.01)
 
 
 def test_json_round_trip():

@@ -57,6 +57,7 @@ import jax.numpy as jnp
 
 from twipjax.dynamics.friction import EXACT_CONTACT, ContactSmoothing, friction_impulse
 from twipjax.dynamics.params import RobotParams
+from twipjax.dynamics.sensors import PlantKinematics
 from twipjax.dynamics.surface import Surface, friction_at, ground_height
 
 PGS_ITERATIONS = 12
@@ -260,3 +261,26 @@ def step_with_contact(
 def step(state, wheel_torques, params, surface, smoothing=EXACT_CONTACT, *, dt=1e-3):
     """One step of :func:`step_with_contact`, returning only the new state."""
     return step_with_contact(state, wheel_torques, params, surface, smoothing, dt=dt)[0]
+
+
+def kinematics(prev: FullState, new: FullState, wheel_torques, normal_force,
+               params: RobotParams, dt: float = 1e-3) -> PlantKinematics:
+    """What the sensors see after the step ``prev -> new`` (accelerations of that step)."""
+    e_f, _ = _frames(new.q[YAW])
+    acc = (new.qd - prev.qd) / dt
+    return PlantKinematics(
+        x=new.q[X],
+        y=new.q[Y],
+        yaw=new.q[YAW],
+        v=jnp.dot(e_f[:2], new.qd[:2]),
+        chassis_acc=jnp.dot(e_f[:2], acc[:2]),
+        vertical_acc=acc[Z],
+        pitch=new.q[PITCH],
+        pitch_rate=new.qd[PITCH],
+        pitch_acc=acc[PITCH],
+        yaw_rate=new.qd[YAW],
+        wheel_angle=new.q[WHEEL_L:],
+        wheel_rate=new.qd[WHEEL_L:],
+        wheel_torque=jnp.clip(wheel_torques, -params.torque_max, params.torque_max),
+        airborne=normal_force <= 0.0,
+    )

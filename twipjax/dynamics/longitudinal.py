@@ -39,6 +39,7 @@ import jax.numpy as jnp
 
 from twipjax.dynamics.friction import EXACT_CONTACT, ContactSmoothing, friction_impulse
 from twipjax.dynamics.params import RobotParams
+from twipjax.dynamics.sensors import PlantKinematics
 from twipjax.dynamics.surface import Surface, friction_at
 
 NORMAL_SWEEPS = 6
@@ -171,3 +172,25 @@ def step_with_contact(
 def step(state, wheel_torques, params, surface, smoothing=EXACT_CONTACT, *, dt=1e-3):
     """One step of :func:`step_with_contact`, returning only the new state."""
     return step_with_contact(state, wheel_torques, params, surface, smoothing, dt=dt)[0]
+
+
+def kinematics(prev: LongitudinalState, new: LongitudinalState, wheel_torques, normal_force,
+               params: RobotParams, dt: float = 1e-3) -> PlantKinematics:
+    """What the sensors see after the step ``prev -> new`` (accelerations of that step)."""
+    zero = jnp.zeros_like(new.x)
+    return PlantKinematics(
+        x=new.x,
+        y=zero,
+        yaw=zero,
+        v=new.v,
+        chassis_acc=(new.v - prev.v) / dt,
+        vertical_acc=zero,
+        pitch=new.pitch,
+        pitch_rate=new.pitch_rate,
+        pitch_acc=(new.pitch_rate - prev.pitch_rate) / dt,
+        yaw_rate=zero,
+        wheel_angle=jnp.stack([new.wheel_angle, new.wheel_angle]),
+        wheel_rate=jnp.stack([new.wheel_rate, new.wheel_rate]),
+        wheel_torque=jnp.clip(wheel_torques, -params.torque_max, params.torque_max),
+        airborne=normal_force <= 0.0,
+    )

@@ -26,11 +26,13 @@ reasoned defaults for a 22 kg, 0.127 m-wheel research TWIP:
 
 * ``I_pitch = 0.35``: the pendulum as a uniform 0.45 m x 0.20 m box, m(h² + w²)/12 = 0.36.
 * ``I_roll = 0.53``, ``I_yaw = 0.29``: the same box, 0.40 m wide.
-* ``J_wheel = 0.082``: a 2.2 kg wheel with its mass near the rim (≈0.02) plus a 1e-4 kg·m² motor
-  rotor seen through a 25:1 gearbox (≈0.06). It is chosen so that the free-spin acceleration at
-  the torque limit, ``torque_max / J_wheel = 183`` rad/s², equals the paper's ω̇_max.
+* ``J_wheel = 0.025``: a 2.2 kg hub-motor wheel (tyre, rim and rotor) with a radius of gyration
+  of 0.107 m, m k² = 0.025.
+* ``torque_max = 15`` N·m per wheel. With these two values the paper's ω̇_max is reproduced as the
+  wheel acceleration that both motors at their limit produce from upright rest on a gripping floor
+  (the no-slip eq. 1): ``2 τ_max c₃ / (c₁ r) = 184`` rad/s² against the paper's 183.3.
 * ``K_wheel = 0.01``: m_W r²/4 for the wheel, plus a little for the tyre.
-* ``track = 0.44`` m and ``torque_max = 15`` N·m per wheel (a 200 W hub drive with gearbox).
+* ``track = 0.44`` m.
 
 Sign conventions: pitch θ is positive for a forward lean; wheel angles and torques are positive
 when they roll the robot forward; yaw ψ is counter-clockwise seen from above.
@@ -59,7 +61,7 @@ class RobotParams(NamedTuple):
     I_pitch: Any = 0.35
     I_roll: Any = 0.53
     I_yaw: Any = 0.29
-    J_wheel: Any = 0.082
+    J_wheel: Any = 0.025
     K_wheel: Any = 0.01
     track: Any = 0.44
     torque_max: Any = 15.0

@@ -1,0 +1,297 @@
+"""The three controllers of the paper (Fig. 6), one law with a temperature.
+
+* ``pid`` (Case 1): the baseline — PD on pitch plus PI on velocity.
+* ``mtte`` (Case 2): conventional MTTE — the *total* input is limited to ±τ̂_max at all times.
+* ``proposed`` (Case 3): only the *velocity* input u_vel is limited to ±τ̂_max, and only while
+  the slip indicator η of either wheel exceeds η*; the pitch input always passes unchanged.
+
+Signs and units
+---------------
+Errors are reference minus measurement and the longitudinal gains are **negative** (§2.2)::
+
+    u_pitch = K_Pθ (0 − θ) + K_Dθ (0 − θ̇)                        N·m
+    u_vel   = K_Pv (V_ref − V) + K_Iv ∫(V_ref − V) dt,  V = r ω̄  N·m  (ω̄ mean of both wheels)
+    u_yaw   = K_Pψ (ψ̇_ref − ψ̇) + K_Iψ ∫(ψ̇_ref − ψ̇) dt          N·m  (yaw gains positive)
+    τ_L = τ/2 − u_yaw/2,   τ_R = τ/2 + u_yaw/2
+
+τ is the total longitudinal torque; the MTT limit acts on it (or on u_vel) and so is shared
+equally by the two wheels. u_yaw > 0 turns the robot counter-clockwise.
+
+The switching law with temperature T (``params.temperature``)::
+
+    gate = H(max_i η_i − η*)            (T = 0, exact)   |  sigmoid((max_i η_i − η*) / T)   (T > 0)
+    u_vel' = gate · clip(u_vel, ±|τ̂_max|) + (1 − gate) · u_vel
+
+with the clip relaxed by :func:`twipjax.smoothing.soft_clip` at a torque width ``T · 2 τ_max``
+(T is a fraction of full scale for both η, whose full scale is 1, and the torque). At T = 0 the
+law is exactly the paper's non-smooth switch; the same code serves all three modes and both
+temperatures (``mode`` is a traced integer, so the three controllers can be ``vmap``-ed).
+
+Signal processing (per control period dt): the absolute wheel angle is encoder + pitch; ω and ω̇
+are backward differences of it; θ̈ is the backward difference of the gyro; V̇ inverts eq. (7) with
+the raw θ̈. ω̇, θ̈ and V̇ then pass through the same first-order low-pass filter (time constant
+``filter_time_constant``; 0 = none), so that η compares V̇ and rω̇ with equal lag. The MTT uses the
+*measured* motor torque of the last period in eq. (10) (the torque that produced the measured
+accelerations).
+
+Starting from rest (a choice the paper leaves open)
+----------------------------------------------------
+With α = 1 on a gripping surface, eq. (12) returns exactly the torque that produced the measured
+accelerations, i.e. the last applied torque. Limiting the total torque to it at all times (Case 2)
+would forbid the torque from ever growing: from rest the robot could never start. twipjax gives
+the limit a headroom of one control period's slew, ``|τ|_limit = |τ̂_max| + ρ dt`` with
+``ρ = mtt_slew_rate = 200 N·m/s`` (0.2 N·m per 1 ms period). On a gripping surface, where
+τ̂_max equals the last applied torque, the conventional MTTE then acts as a slew-rate limit of ρ;
+once a wheel slips, τ̂_max drops to the torque the ground transmits and the limit clamps to it.
+The same headroom applies to the proposed limiter while it is engaged (one law). Tests show that
+the paper's outcomes hold for ρ from 50 to 1000 N·m/s.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from twipjax.control import estimators as est
+from twipjax.dynamics.params import RobotParams, paper_robot, validate_robot
+from twipjax.dynamics.sensors import Measurement
+from twipjax.smoothing import soft_clip, soft_step
+
+MODES = {"pid": 0, "mtte": 1, "proposed": 2}
+PAPER_GAINS = (-120.0, -15.0, -15.0, -1.2)
+MTT_SLEW_RATE = 200.0
+"""N·m/s: headroom of the MTT limit on a gripping surface (see "Starting from rest" above)."""
+PAPER_YAW_GAINS = (2.0, 10.0)
+"""Yaw-rate PI gains (N·m·s/rad, N·m/rad); the paper does not give them."""
+
+
+class ControllerParams(NamedTuple):
+    """Controller parameters: a pytree that optax can update (``mode`` excepted)."""
+
+    gains: Any  # (4,) [K_Pθ N·m/rad, K_Dθ N·m·s/rad, K_Pv N·s, K_Iv N], all < 0
+    yaw_gains: Any  # (2,) [K_Pψ N·m·s/rad, K_Iψ N·m/rad], >= 0
+    eta_threshold: Any  # () η*, > 0
+    alpha: Any  # () acceleration ratio α of eq. (12), 0 < α <= 1
+    temperature: Any  # () limiter temperature T >= 0 (0: exact)
+    filter_time_constant: Any  # () s, low-pass on ω̇, θ̈, V̇ (0: none)
+    mtt_slew_rate: Any  # () N·m/s, headroom of the limit above |τ̂_max| per second (docstring)
+    dt: Any  # () s, control period
+    mode: Any  # () int, MODES[name]
+    model: RobotParams  # nominal robot model used by the estimators
+
+
+class Reference(NamedTuple):
+    """Set-points of one control period."""
+
+    v_ref: Any  # () m/s
+    yaw_rate_ref: Any  # () rad/s
+
+
+class ControllerState(NamedTuple):
+    """Memory of the controller between periods."""
+
+    wheel_angle: Any  # (2,) rad, last absolute wheel angle
+    wheel_rate: Any  # (2,) rad/s, last wheel rate
+    wheel_acc: Any  # (2,) rad/s², filtered
+    pitch_rate: Any  # () rad/s, last gyro pitch rate
+    pitch_acc: Any  # () rad/s², filtered
+    chassis_acc: Any  # () m/s², filtered V̇
+    vel_integral: Any  # () m, ∫(V_ref − V) dt
+    yaw_integral: Any  # () rad, ∫(ψ̇_ref − ψ̇) dt
+    slip_observer: Any  # () λ̂ of eq. (5) (diagnostic baseline)
+
+
+class ControllerInfo(NamedTuple):
+    """Per-period signals, enough to draw every figure of the paper."""
+
+    u_pitch: Any  # () N·m
+    u_vel: Any  # () N·m, after the limiter
+    u_vel_command: Any  # () N·m, before the limiter
+    tau: Any  # () N·m, total longitudinal torque
+    tau_max: Any  # () N·m, τ̂_max of eq. (12) (signed)
+    eta: Any  # (2,) slip indicator per wheel
+    limiter: Any  # () gate in [0, 1] (1: limit engaged)
+    v_wheel: Any  # () m/s, r ω̄
+    chassis_acc: Any  # () m/s², estimated V̇
+    wheel_acc: Any  # (2,) rad/s², estimated ω̇
+    pitch_acc: Any  # () rad/s², estimated θ̈
+    driving_force: Any  # () N, F̂_d of eq. (10)
+    u_yaw: Any  # () N·m
+    slip_observer: Any  # () λ̂ of eq. (5)
+
+
+def paper_controller(mode: str = "proposed", model: RobotParams | None = None, **overrides):
+    """The paper's simulation controller (§4): gains [−120, −15, −15, −1.2], η* = 0.1, α = 1."""
+    if mode not in MODES:
+        raise ValueError(f"unknown controller mode {mode!r}; expected one of {sorted(MODES)}")
+    params = ControllerParams(
+        gains=np.array(PAPER_GAINS),
+        yaw_gains=np.array(PAPER_YAW_GAINS),
+        eta_threshold=0.1,
+        alpha=1.0,
+        temperature=0.0,
+        filter_time_constant=0.0,
+        mtt_slew_rate=MTT_SLEW_RATE,
+        dt=1e-3,
+        mode=MODES[mode],
+        model=paper_robot() if model is None else model,
+    )._replace(**overrides)
+    return validate_controller(params)
+
+
+def validate_controller(params: ControllerParams) -> ControllerParams:
+    """Check concrete parameters before any jit; raise ``ValueError`` naming the field."""
+
+    def vector(name, n):
+        raw = getattr(params, name)
+        try:
+            a = np.asarray(raw, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"controller field {name!r}: expected {n} numbers, got {raw!r}") from None
+        if a.shape != (n,):
+            raise ValueError(f"controller field {name!r}: expected shape ({n},), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"controller field {name!r}: must be finite, got {a.tolist()}")
+        return a
+
+    def scalar(name):
+        raw = getattr(params, name)
+        try:
+            a = np.asarray(raw, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"controller field {name!r}: expected a number, got {raw!r}") from None
+        if a.shape != () or not math.isfinite(float(a)):
+            raise ValueError(f"controller field {name!r}: expected a finite scalar, got {raw!r}")
+        return float(a)
+
+    gains = vector("gains", 4)
+    if np.any(gains >= 0):
+        raise ValueError(f"controller field 'gains': all four must be negative (§2.2), got {gains.tolist()}")
+    yaw = vector("yaw_gains", 2)
+    if np.any(yaw < 0):
+        raise ValueError(f"controller field 'yaw_gains': must be >= 0, got {yaw.tolist()}")
+    eta = scalar("eta_threshold")
+    if eta <= 0:
+        raise ValueError(f"controller field 'eta_threshold': η* must be > 0, got {eta}")
+    alpha = scalar("alpha")
+    if not 0 < alpha <= 1:
+        raise ValueError(f"controller field 'alpha': need 0 < α <= 1, got {alpha}")
+    temperature = scalar("temperature")
+    if temperature < 0:
+        raise ValueError(f"controller field 'temperature': must be >= 0, got {temperature}")
+    tau_f = scalar("filter_time_constant")
+    if tau_f < 0:
+        raise ValueError(f"controller field 'filter_time_constant': must be >= 0, got {tau_f}")
+    slew = scalar("mtt_slew_rate")
+    if slew < 0:
+        raise ValueError(f"controller field 'mtt_slew_rate': must be >= 0, got {slew}")
+    dt = scalar("dt")
+    if dt <= 0:
+        raise ValueError(f"controller field 'dt': must be > 0, got {dt}")
+    mode = params.mode
+    if isinstance(mode, str):
+        if mode not in MODES:
+            raise ValueError(f"controller field 'mode': unknown mode {mode!r}; expected one of {sorted(MODES)}")
+        mode = MODES[mode]
+    if int(mode) not in MODES.values() or float(mode) != int(mode):
+        raise ValueError(f"controller field 'mode': expected one of {MODES}, got {mode!r}")
+    return ControllerParams(
+        gains=gains, yaw_gains=yaw, eta_threshold=eta, alpha=alpha, temperature=temperature,
+        filter_time_constant=tau_f, mtt_slew_rate=slew, dt=dt, mode=int(mode), model=validate_robot(params.model),
+    )
+
+
+def init_state(measurement: Measurement, params: ControllerParams, wheel_rate=(0.0, 0.0)):
+    """Controller memory before the first period; ``wheel_rate`` (rad/s) is the known initial ω."""
+    wheel_rate = jnp.asarray(wheel_rate, dtype=jnp.result_type(float)) + jnp.zeros(2)
+    angle = measurement.encoder + measurement.pitch
+    zero = jnp.zeros(())
+    return ControllerState(
+        wheel_angle=angle - params.dt * wheel_rate,
+        wheel_rate=wheel_rate,
+        wheel_acc=jnp.zeros(2),
+        pitch_rate=measurement.pitch_rate,
+        pitch_acc=zero,
+        chassis_acc=zero,
+        vel_integral=zero,
+        yaw_integral=zero,
+        slip_observer=zero,
+    )
+
+
+def switching_limiter(u_pitch, u_vel, eta, tau_max, params: ControllerParams):
+    """The MTT limiter of the three modes at temperature ``params.temperature`` (Fig. 5, 6).
+
+    ``u_pitch``, ``u_vel``: () N·m commands; ``eta``: (2,) slip indicators; ``tau_max``: () N·m,
+    eq. (12). Returns ``(tau, u_vel_limited, gate)``: the total torque, the velocity input after the
+    limiter (for ``mtte``: ``tau − u_pitch``) and the gate in [0, 1].
+    """
+    mode = jnp.asarray(params.mode)
+    is_mtte = mode == MODES["mtte"]
+    switch = soft_step(jnp.max(eta) - params.eta_threshold, params.temperature)
+    gate = jnp.where(mode == MODES["pid"], 0.0, jnp.where(is_mtte, 1.0, switch))
+    limited_input = jnp.where(is_mtte, u_pitch + u_vel, u_vel)
+    torque_width = params.temperature * 2.0 * params.model.torque_max
+    bound = jnp.abs(tau_max) + params.mtt_slew_rate * params.dt
+    clipped = soft_clip(limited_input, bound, torque_width)
+    limited = gate * clipped + (1.0 - gate) * limited_input
+    tau = jnp.where(is_mtte, limited, u_pitch + limited)
+    return tau, tau - u_pitch, gate
+
+
+def controller_step(state: ControllerState, measurement: Measurement, reference: Reference,
+                    params: ControllerParams):
+    """One control period: ``(state, measurement, reference, params) -> (torques, state, info)``.
+
+    Returns the (2,) wheel torque commands (left, right), N·m, positive driving forward.
+    """
+    model, dt = params.model, params.dt
+    beta = dt / (params.filter_time_constant + dt)
+
+    angle = measurement.encoder + measurement.pitch
+    wheel_rate = (angle - state.wheel_angle) / dt
+    wheel_acc = state.wheel_acc + beta * ((wheel_rate - state.wheel_rate) / dt - state.wheel_acc)
+    pitch_acc_raw = (measurement.pitch_rate - state.pitch_rate) / dt
+    pitch_acc = state.pitch_acc + beta * (pitch_acc_raw - state.pitch_acc)
+    v_dot_raw = est.chassis_acceleration(
+        measurement.imu_acc, measurement.pitch, measurement.pitch_rate, pitch_acc_raw, model.l_imu)
+    chassis_acc = state.chassis_acc + beta * (v_dot_raw - state.chassis_acc)
+    eta = est.slip_indicator(chassis_acc, wheel_acc, model.r, model.wheel_acc_max)
+
+    # Baseline (Case 1): PD on pitch, PI on velocity, PI on yaw rate.
+    v_wheel = model.r * jnp.mean(wheel_rate)
+    e_v = reference.v_ref - v_wheel
+    vel_integral = state.vel_integral + dt * e_v
+    kp_th, kd_th, kp_v, ki_v = (params.gains[i] for i in range(4))
+    u_pitch = kp_th * (0.0 - measurement.pitch) + kd_th * (0.0 - measurement.pitch_rate)
+    u_vel_cmd = kp_v * e_v + ki_v * vel_integral
+    e_yaw = reference.yaw_rate_ref - measurement.yaw_rate
+    yaw_integral = state.yaw_integral + dt * e_yaw
+    u_yaw = params.yaw_gains[0] * e_yaw + params.yaw_gains[1] * yaw_integral
+
+    # MTT estimation, eqs. (10) and (12), from the measured torque of the last period.
+    torque_meas = jnp.sum(measurement.motor_torque)
+    force = est.driving_force(torque_meas, jnp.mean(wheel_acc), model)
+    tau_max = est.max_transmissible_torque(
+        force, measurement.pitch, measurement.pitch_rate, pitch_acc, params.alpha, model)
+
+    tau, u_vel, gate = switching_limiter(u_pitch, u_vel_cmd, eta, tau_max, params)
+    torques = jnp.stack([0.5 * (tau - u_yaw), 0.5 * (tau + u_yaw)])
+
+    slip_observer = state.slip_observer + dt * est.slip_ratio_observer_rate(
+        state.slip_observer, jnp.mean(wheel_rate), jnp.mean(wheel_acc), torque_meas,
+        model.m_body + 2.0 * model.m_wheel, 2.0 * model.J_wheel, model.r)
+    new_state = ControllerState(
+        wheel_angle=angle, wheel_rate=wheel_rate, wheel_acc=wheel_acc,
+        pitch_rate=measurement.pitch_rate, pitch_acc=pitch_acc, chassis_acc=chassis_acc,
+        vel_integral=vel_integral, yaw_integral=yaw_integral, slip_observer=slip_observer,
+    )
+    info = ControllerInfo(
+        u_pitch=u_pitch, u_vel=u_vel, u_vel_command=u_vel_cmd, tau=tau, tau_max=tau_max, eta=eta,
+        limiter=gate, v_wheel=v_wheel, chassis_acc=chassis_acc, wheel_acc=wheel_acc,
+        pitch_acc=pitch_acc, driving_force=force, u_yaw=u_yaw, slip_observer=slip_observer,
+    )
+    return torques, new_state, info

@@ -1,0 +1,42 @@
+"""The paper's scenario × controller grid as one vmapped closed-loop simulation.
+
+``grid(robot, ...)`` builds the stacked inputs on the host; ``simulate_grid`` is a pure function
+of them (the caller applies ``jax.jit``), so the twelve runs of §4 compile once.
+"""
+
+from __future__ import annotations
+
+import jax
+
+from twipjax import sim
+from twipjax.control.controller import MODES, paper_controller
+from twipjax.dynamics.params import RobotParams
+from twipjax.dynamics.surface import ICE
+from twipjax.dynamics.sensors import IDEAL_SENSORS, SensorConfig
+from twipjax.scenarios import SCENARIOS, paper_scenario, stack
+
+CONTROLLERS = tuple(MODES)
+
+
+def grid(robot: RobotParams, scenarios=SCENARIOS, controllers=CONTROLLERS, *, ice_scale=1.0,
+         ice=ICE, controller_overrides=None):
+    """Host-side inputs: ``(cases, data, ctrl)`` with ``cases`` a list of (scenario, controller)."""
+    overrides = controller_overrides or {}
+    cases, data, ctrl = [], [], []
+    for name in scenarios:
+        d, _ = paper_scenario(name, robot, ice_scale=ice_scale, ice=ice)
+        for mode in controllers:
+            cases.append((name, mode))
+            data.append(d)
+            ctrl.append(paper_controller(mode, model=robot, **overrides))
+    return cases, stack(data), stack(ctrl)
+
+
+def simulate_grid(robot: RobotParams, data, ctrl, sensors: SensorConfig = IDEAL_SENSORS, key=None):
+    """Vmapped :func:`twipjax.sim.simulate` on the full model over the leading axis of inputs."""
+    key = jax.random.PRNGKey(0) if key is None else key
+
+    def one(d, c):
+        return sim.simulate("full", d.initial_state, d.reference, robot, d.surface, c, sensors, key)
+
+    return jax.vmap(one)(data, ctrl)
