@@ -13,7 +13,6 @@ from twipjax.control.controller import (
     switching_limiter,
     validate_controller,
 )
-from twipjax.dynamics import full
 from twipjax.dynamics import longitudinal as lon
 from twipjax.dynamics.friction import ContactSmoothing
 from twipjax.dynamics.params import paper_robot

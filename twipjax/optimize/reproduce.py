@@ -11,8 +11,8 @@ import jax
 from twipjax import sim
 from twipjax.control.controller import MODES, paper_controller
 from twipjax.dynamics.params import RobotParams
-from twipjax.dynamics.surface import ICE
 from twipjax.dynamics.sensors import IDEAL_SENSORS, SensorConfig
+from twipjax.dynamics.surface import ICE
 from twipjax.scenarios import SCENARIOS, paper_scenario, stack
 
 CONTROLLERS = tuple(MODES)

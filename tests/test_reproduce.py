@@ -1,0 +1,99 @@
+"""The paper's §4 outcomes on the analytic (full) model, and that they are not a knife-edge."""
+
+import itertools
+
+import jax
+import numpy as np
+import pytest
+
+from twipjax.dynamics.params import paper_robot
+from twipjax.optimize import reproduce
+from twipjax.optimize.outcomes import outcome
+from twipjax.scenarios import paper_scenario
+
+P = paper_robot()
+ICE_SCENARIOS = ("acceleration", "deceleration", "solo_wheel")
+
+
+def outcomes_for(robot, ice_scale=1.0, scenarios=("acceleration", "deceleration", "step_down",
+                                                  "solo_wheel")):
+    cases, data, ctrl = reproduce.grid(robot, scenarios, ice_scale=ice_scale)
+    return cases, data, ctrl
+
+
+@pytest.fixture(scope="module")
+def paper_grid():
+    cases, data, ctrl = outcomes_for(P)
+    traj = jax.jit(lambda d, c: reproduce.simulate_grid(P, d, c))(data, ctrl)
+    return dict(zip(cases, range(len(cases)))), traj, jax.vmap(outcome)(traj)
+
+
+def test_pid_falls_and_proposed_passes_the_ice(paper_grid):
+    index, traj, out = paper_grid
+    for name in ("acceleration", "deceleration"):
+        assert bool(out.fell[index[(name, "pid")]]), name
+    for name in ICE_SCENARIOS + ("step_down",):
+        assert not bool(out.fell[index[(name, "proposed")]]), name
+    for name in ("acceleration", "solo_wheel"):  # leaves the icy section
+        _, info = paper_scenario(name, P)
+        assert float(out.final_position_m[index[(name, "proposed")]]) > info.ice[0][1]
+    dec = index[("deceleration", "proposed")]
+    _, info = paper_scenario("deceleration", P)
+    assert abs(float(traj.v[dec, -1])) < 0.1  # it comes (nearly: slow PI pole) to a stop ...
+    assert info.ice[0][0] < float(traj.x[dec, -1]) < info.ice[0][1]  # ... on the ice, as in §4.2
+    # the slip indicator engaged the limiter in every ice scenario
+    for name in ICE_SCENARIOS:
+        assert float(traj.info.limiter[index[(name, "proposed")]].max()) == 1.0
+
+
+def test_step_down_proposed_has_the_smallest_pitch_excursion(paper_grid):
+    index, traj, _ = paper_grid
+    edge = paper_scenario("step_down", P)[1].step_x
+    excursion = {}
+    for mode in reproduce.CONTROLLERS:
+        i = index[("step_down", mode)]
+        after = np.asarray(traj.x[i]) >= edge
+        excursion[mode] = float(np.max(np.abs(np.asarray(traj.pitch[i])[after])))
+        assert float(np.asarray(traj.normal_force[i])[after].min()) == 0.0  # it flew
+    assert excursion["proposed"] <= min(excursion.values()) + 1e-12, excursion
+
+
+def test_documented_deviations_from_the_paper(paper_grid):
+    """Pinned so that a change is noticed: see the README, "Where we differ from the paper"."""
+    index, _, out = paper_grid
+    for name in ICE_SCENARIOS:
+        assert not bool(out.fell[index[(name, "mtte")]]), name  # paper: falls
+    assert not bool(out.fell[index[("solo_wheel", "pid")]])  # paper: falls
+
+
+@pytest.mark.slow
+def test_outcomes_hold_for_plus_minus_20_percent():
+    """I₂, J_W and the ice boundaries at ±20 % (all 8 corners)."""
+    corners = list(itertools.product((0.8, 1.2), repeat=3))
+    grids = []
+    robots = []
+    for i2, jw, ice in corners:
+        robot = P._replace(I_pitch=P.I_pitch * i2, J_wheel=P.J_wheel * jw)
+        cases, data, ctrl = outcomes_for(robot, ice_scale=ice, scenarios=ICE_SCENARIOS)
+        grids.append((data, ctrl))
+        robots.append(robot)
+    stack = lambda xs: jax.tree.map(lambda *a: np.stack(a), *xs)  # noqa: E731
+    data = stack([g[0] for g in grids])
+    ctrl = stack([g[1] for g in grids])
+    robots = stack(robots)
+    run = jax.jit(jax.vmap(lambda r, d, c: jax.vmap(outcome)(reproduce.simulate_grid(r, d, c))))
+    out = run(robots, data, ctrl)
+    fell = np.asarray(out.fell)
+    pid_survives = set()
+    for k, corner in enumerate(corners):
+        got = dict(zip(cases, fell[k]))
+        for name in ICE_SCENARIOS:  # robust: the proposed controller never falls
+            assert not got[(name, "proposed")], (corner, name)
+        for name in ("acceleration", "deceleration"):
+            if not got[(name, "pid")]:
+                pid_survives.add((corner, name))
+    # Not robust (documented in the README): with a lighter pendulum (I₂ −20 %) and heavier wheels
+    # (J_W +20 %) the reference step needs less traction than the ice's static friction gives, so
+    # PID does not slip and survives too. In the other six corners PID falls in both scenarios.
+    assert pid_survives == {((0.8, 1.2, ice), name) for ice in (0.8, 1.2)
+                            for name in ("acceleration", "deceleration")}
