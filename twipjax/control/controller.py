@@ -194,13 +194,15 @@ def validate_controller(params: ControllerParams) -> ControllerParams:
     mode = params.mode
     if isinstance(mode, str):
         if mode not in MODES:
-            raise ValueError(f"controller field 'mode': unknown mode {mode!r}; expected one of {sorted(MODES)}")
+            raise ValueError(
+                f"controller field 'mode': unknown mode {mode!r}; expected one of {sorted(MODES)}")
         mode = MODES[mode]
     if int(mode) not in MODES.values() or float(mode) != int(mode):
         raise ValueError(f"controller field 'mode': expected one of {MODES}, got {mode!r}")
     return ControllerParams(
         gains=gains, yaw_gains=yaw, eta_threshold=eta, alpha=alpha, temperature=temperature,
-        filter_time_constant=tau_f, mtt_slew_rate=slew, dt=dt, mode=int(mode), model=validate_robot(params.model),
+        filter_time_constant=tau_f, mtt_slew_rate=slew, dt=dt, mode=int(mode),
+        model=validate_robot(params.model),
     )
 
 
