@@ -97,3 +97,17 @@ def test_outcomes_hold_for_plus_minus_20_percent():
     # PID does not slip and survives too. In the other six corners PID falls in both scenarios.
     assert pid_survives == {((0.8, 1.2, ice), name) for ice in (0.8, 1.2)
                             for name in ("acceleration", "deceleration")}
+
+
+def test_unknown_scenario_and_malformed_files(tmp_path):
+    with pytest.raises(ValueError, match="unknown scenario"):
+        paper_scenario("icy_hill", P)
+    from twipjax.dynamics.params import robot_from_dict
+    from twipjax.jsonio import read_json
+
+    bad = tmp_path / "robot.json"
+    bad.write_text('{"schema": "twipjax.robot", "version": 1, "params": {')
+    with pytest.raises(ValueError, match="malformed JSON"):
+        read_json(bad)
+    with pytest.raises(ValueError, match="expected a JSON object"):
+        robot_from_dict([1, 2, 3])
