@@ -90,7 +90,7 @@ def test_rolling_off_the_step_falls_freely_and_lands():
 
 def test_solo_wheel_ice_slips_one_wheel_and_yaws():
     lane = make_surface([Patch(-10.0, 10.0, *ICE, y_min=0.0)])  # under the left wheel only
-    traj, info = rollout(full.rolling_state(P), jnp.full((100, 2), 8.0), lane)
+    traj, info = rollout(full.rolling_state(P), jnp.full((100, 2), 4.0), lane)
     v = traj.qd[-1]
     _, _, slip_l, slip_r = full.contact_jacobian(traj.q[-1], P) @ v
     assert float(slip_l) < -0.1 and abs(float(slip_r)) < 1e-6

@@ -43,8 +43,9 @@ the limit a headroom of one control period's slew, ``|τ|_limit = |τ̂_max| + �
 ``ρ = mtt_slew_rate = 200 N·m/s`` (0.2 N·m per 1 ms period). On a gripping surface, where
 τ̂_max equals the last applied torque, the conventional MTTE then acts as a slew-rate limit of ρ;
 once a wheel slips, τ̂_max drops to the torque the ground transmits and the limit clamps to it.
-The same headroom applies to the proposed limiter while it is engaged (one law). Tests show that
-the paper's outcomes hold for ρ from 50 to 1000 N·m/s.
+The same headroom applies to the proposed limiter while it is engaged (one law). The outcomes of
+the README's table do not change for ρ from 50 to 2000 N·m/s (measured on the acceleration and
+deceleration scenarios).
 """
 
 from __future__ import annotations

@@ -151,7 +151,7 @@ def step_with_contact(
         d_pitch_rate = th_free - state.pitch_rate + dth * p
         return jnp.maximum(dt * (m_t * params.g - b * c * state.pitch_rate**2) - b * s * d_pitch_rate, 0.0)
 
-    p = jnp.zeros(())
+    p = p_req  # start from the sticking hypothesis: stick wherever sticking is consistent
     for _ in range(NORMAL_SWEEPS):
         p_n = normal_impulse(p)
         p = friction_impulse(p_req[None], p_n, mu_s, mu_k, smoothing.friction, scale)[0]
