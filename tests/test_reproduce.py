@@ -22,9 +22,8 @@ def outcomes_for(robot, ice_scale=1.0, scenarios=("acceleration", "deceleration"
 
 
 @pytest.fixture(scope="module")
-def paper_grid():
-    cases, data, ctrl = outcomes_for(P)
-    traj = jax.jit(lambda d, c: reproduce.simulate_grid(P, d, c))(data, ctrl)
+def paper_grid(paper_grid_run):
+    cases, _, traj = paper_grid_run
     return dict(zip(cases, range(len(cases)))), traj, jax.vmap(outcome)(traj)
 
 

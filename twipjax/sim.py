@@ -32,13 +32,21 @@ from twipjax.control.controller import (
     controller_step,
     init_state,
 )
+from twipjax.control.defaults import FALL_ANGLE_DEG
 from twipjax.dynamics import full, longitudinal
 from twipjax.dynamics.friction import EXACT_CONTACT, ContactSmoothing
 from twipjax.dynamics.params import RobotParams
-from twipjax.dynamics.sensors import IDEAL_SENSORS, SensorConfig, delay, ideal_measurement, measure
+from twipjax.dynamics.sensors import (
+    IDEAL_SENSORS,
+    Measurement,
+    SensorConfig,
+    delay,
+    ideal_measurement,
+    measure,
+)
 from twipjax.dynamics.surface import Surface
 
-FALL_ANGLE = math.radians(50.0)
+FALL_ANGLE = math.radians(FALL_ANGLE_DEG)
 
 
 class Plant(NamedTuple):
@@ -73,6 +81,7 @@ class Trajectory(NamedTuple):
     yaw_rate_ref: Any  # (n,) rad/s
     fallen: Any  # (n,) bool
     info: ControllerInfo  # controller signals, each (n, ...)
+    measurement: Measurement  # what the controller was given, each (n, ...)
 
 
 def wheel_slip(kin, robot: RobotParams):
@@ -133,7 +142,7 @@ def simulate(
             t=(k + 1) * dt, x=kin.x, y=kin.y, yaw=kin.yaw, v=kin.v, pitch=kin.pitch,
             yaw_rate=kin.yaw_rate, wheel_rate=kin.wheel_rate, slip=wheel_slip(kin, robot),
             torque=kin.wheel_torque, normal_force=normal, mu_k=mu_k, v_ref=ref.v_ref,
-            yaw_rate_ref=ref.yaw_rate_ref, fallen=fallen, info=info,
+            yaw_rate_ref=ref.yaw_rate_ref, fallen=fallen, info=info, measurement=delivered,
         )
         return (new, ctrl, meas_new, meas, fallen), out
 

@@ -57,16 +57,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from twipjax.control import estimators as est
+from twipjax.control.defaults import (  # noqa: F401  (re-exported)
+    CONTROL_PERIOD,
+    MODES,
+    MTT_SLEW_RATE,
+    PAPER_ALPHA,
+    PAPER_ETA_THRESHOLD,
+    PAPER_GAINS,
+    PAPER_YAW_GAINS,
+)
 from twipjax.dynamics.params import RobotParams, paper_robot, validate_robot
 from twipjax.dynamics.sensors import Measurement
 from twipjax.smoothing import soft_clip, soft_step
-
-MODES = {"pid": 0, "mtte": 1, "proposed": 2}
-PAPER_GAINS = (-120.0, -15.0, -15.0, -1.2)
-MTT_SLEW_RATE = 200.0
-"""N·m/s: headroom of the MTT limit on a gripping surface (see "Starting from rest" above)."""
-PAPER_YAW_GAINS = (2.0, 10.0)
-"""Yaw-rate PI gains (N·m·s/rad, N·m/rad); the paper does not give them."""
 
 
 class ControllerParams(NamedTuple):
@@ -131,12 +133,12 @@ def paper_controller(mode: str = "proposed", model: RobotParams | None = None, *
     params = ControllerParams(
         gains=np.array(PAPER_GAINS),
         yaw_gains=np.array(PAPER_YAW_GAINS),
-        eta_threshold=0.1,
-        alpha=1.0,
+        eta_threshold=PAPER_ETA_THRESHOLD,
+        alpha=PAPER_ALPHA,
         temperature=0.0,
         filter_time_constant=0.0,
         mtt_slew_rate=MTT_SLEW_RATE,
-        dt=1e-3,
+        dt=CONTROL_PERIOD,
         mode=MODES[mode],
         model=paper_robot() if model is None else model,
     )._replace(**overrides)
@@ -249,7 +251,8 @@ def controller_step(state: ControllerState, measurement: Measurement, reference:
                     params: ControllerParams):
     """One control period: ``(state, measurement, reference, params) -> (torques, state, info)``.
 
-    Returns the (2,) wheel torque commands (left, right), N·m, positive driving forward.
+    Returns the (2,) wheel torque commands (left, right), N·m, positive driving forward, clipped
+    to the motor limit ``model.torque_max``.
     """
     model, dt = params.model, params.dt
     beta = dt / (params.filter_time_constant + dt)
@@ -282,7 +285,8 @@ def controller_step(state: ControllerState, measurement: Measurement, reference:
         force, measurement.pitch, measurement.pitch_rate, pitch_acc, params.alpha, model)
 
     tau, u_vel, gate = switching_limiter(u_pitch, u_vel_cmd, eta, tau_max, params)
-    torques = jnp.stack([0.5 * (tau - u_yaw), 0.5 * (tau + u_yaw)])
+    torques = jnp.clip(jnp.stack([0.5 * (tau - u_yaw), 0.5 * (tau + u_yaw)]),
+                       -model.torque_max, model.torque_max)
 
     slip_observer = state.slip_observer + dt * est.slip_ratio_observer_rate(
         state.slip_observer, jnp.mean(wheel_rate), jnp.mean(wheel_acc), torque_meas,

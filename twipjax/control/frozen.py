@@ -1,0 +1,360 @@
+"""The frozen, exact controller that runs on the robot: pure Python, no JAX.
+
+``FrozenController`` is the JAX controller of :mod:`twipjax.control.controller` at temperature 0 —
+the same law, the same signal processing, the same order of floating-point operations — written
+in plain Python floats so that a 1 kHz loop on a small robot computer can run it. Importing this
+module never imports JAX (a test checks it in a subprocess).
+
+Units and signs (as the JAX controller): m, s, rad, N·m; pitch forward lean positive; wheel angles
+and torques positive rolling/driving forward; yaw counter-clockwise seen from above positive; IMU
+accelerations in the eq. (7) convention (upright at rest ``ax = 0``, ``az = −g``).
+
+Safety: a NaN or inf input, an encoder jump larger than ``max_wheel_speed · dt``, or a pitch beyond
+``fall_angle_deg`` latches a fault; from then on ``step`` returns zero torque until ``reset()``.
+Nothing in the law divides by the wheel speed.
+
+File format (``frozen_controller.json``, schema ``twipjax.frozen_controller`` version 1)::
+
+    {"schema": "twipjax.frozen_controller", "version": 1,
+     "mode": "pid" | "mtte" | "proposed", "control_period_s": 0.001,
+     "gains": {"K_P_theta", "K_D_theta", "K_P_v", "K_I_v"  (all < 0), "K_P_yaw", "K_I_yaw" (>= 0)},
+     "eta_threshold": η* (> 0), "alpha": α (0 < α <= 1),
+     "robot": {"r", "J_wheel", "m_body", "m_wheel", "l", "l_imu", "wheel_acc_max"} (all > 0),
+     "torque_limit_nm": per-wheel command limit (> 0),
+     "signal_processing": {"filter_time_constant_s" (>= 0), "mtt_slew_rate_nm_per_s" (>= 0),
+                           "max_wheel_speed_rad_s" (> 0), "fall_angle_deg" (0 < · < 90)},
+     "provenance": {"twipjax_version", "git_commit", "source", "loss", "seed"}}
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from twipjax import __version__
+from twipjax.control.defaults import (
+    CONTROL_PERIOD,
+    FALL_ANGLE_DEG,
+    MODES,
+    MTT_SLEW_RATE,
+    PAPER_ALPHA,
+    PAPER_ETA_THRESHOLD,
+    PAPER_GAINS,
+    PAPER_YAW_GAINS,
+)
+from twipjax.dynamics.params import RobotParams
+from twipjax.jsonio import atomic_write_json, check_document, finite_float, read_json
+
+SCHEMA = "twipjax.frozen_controller"
+VERSION = 1
+GAIN_NAMES = ("K_P_theta", "K_D_theta", "K_P_v", "K_I_v")
+YAW_GAIN_NAMES = ("K_P_yaw", "K_I_yaw")
+ROBOT_FIELDS = ("r", "J_wheel", "m_body", "m_wheel", "l", "l_imu", "wheel_acc_max")
+PROCESSING_FIELDS = ("filter_time_constant_s", "mtt_slew_rate_nm_per_s", "max_wheel_speed_rad_s",
+                     "fall_angle_deg")
+PROVENANCE_FIELDS = ("twipjax_version", "git_commit", "source", "loss", "seed")
+DEFAULT_MAX_WHEEL_SPEED = 150.0
+"""rad/s (19 m/s at r = 0.127 m): an encoder step beyond ``max_wheel_speed · dt`` is a fault."""
+
+
+def _section(doc, name):
+    value = doc.get(name)
+    if not isinstance(value, dict):
+        raise ValueError(f"field {name!r}: missing or not an object")
+    return value
+
+
+def _number(section, key, where):
+    if key not in section:
+        raise ValueError(f"field '{where}.{key}': missing")
+    return finite_float(section[key], f"{where}.{key}")
+
+
+def _no_unknown(section, allowed, where):
+    unknown = sorted(set(section) - set(allowed))
+    if unknown:
+        raise ValueError(f"field '{where}.{unknown[0]}': unknown field")
+
+
+@dataclass(frozen=True)
+class FrozenConfig:
+    """Validated contents of a frozen-controller document."""
+
+    mode: str
+    dt: float
+    gains: tuple  # (K_Pθ, K_Dθ, K_Pv, K_Iv)
+    yaw_gains: tuple  # (K_Pψ, K_Iψ)
+    eta_threshold: float
+    alpha: float
+    robot: dict
+    torque_limit: float
+    filter_time_constant: float
+    mtt_slew_rate: float
+    max_wheel_speed: float
+    fall_angle_deg: float
+    provenance: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {
+            "schema": SCHEMA,
+            "version": VERSION,
+            "mode": self.mode,
+            "control_period_s": self.dt,
+            "gains": dict(zip(GAIN_NAMES + YAW_GAIN_NAMES, self.gains + self.yaw_gains)),
+            "eta_threshold": self.eta_threshold,
+            "alpha": self.alpha,
+            "robot": dict(self.robot),
+            "torque_limit_nm": self.torque_limit,
+            "signal_processing": {
+                "filter_time_constant_s": self.filter_time_constant,
+                "mtt_slew_rate_nm_per_s": self.mtt_slew_rate,
+                "max_wheel_speed_rad_s": self.max_wheel_speed,
+                "fall_angle_deg": self.fall_angle_deg,
+            },
+            "provenance": dict(self.provenance),
+        }
+
+    @staticmethod
+    def from_dict(doc: Any) -> FrozenConfig:
+        """Validate a document; every error names the offending field."""
+        check_document(doc, SCHEMA, VERSION)
+        _no_unknown(doc, ("schema", "version", "mode", "control_period_s", "gains", "eta_threshold",
+                          "alpha", "robot", "torque_limit_nm", "signal_processing", "provenance"), "")
+        mode = doc.get("mode")
+        if mode not in MODES:
+            raise ValueError(f"field 'mode': expected one of {sorted(MODES)}, got {mode!r}")
+        dt = _number(doc, "control_period_s", "")
+        if dt <= 0:
+            raise ValueError(f"field 'control_period_s': must be > 0, got {dt}")
+        g = _section(doc, "gains")
+        _no_unknown(g, GAIN_NAMES + YAW_GAIN_NAMES, "gains")
+        gains = tuple(_number(g, k, "gains") for k in GAIN_NAMES)
+        for k, v in zip(GAIN_NAMES, gains):
+            if v >= 0:
+                raise ValueError(f"field 'gains.{k}': must be negative (§2.2), got {v}")
+        yaw = tuple(_number(g, k, "gains") for k in YAW_GAIN_NAMES)
+        for k, v in zip(YAW_GAIN_NAMES, yaw):
+            if v < 0:
+                raise ValueError(f"field 'gains.{k}': must be >= 0, got {v}")
+        eta = _number(doc, "eta_threshold", "")
+        if eta <= 0:
+            raise ValueError(f"field 'eta_threshold': η* must be > 0, got {eta}")
+        alpha = _number(doc, "alpha", "")
+        if not 0 < alpha <= 1:
+            raise ValueError(f"field 'alpha': need 0 < α <= 1, got {alpha}")
+        rob = _section(doc, "robot")
+        _no_unknown(rob, ROBOT_FIELDS, "robot")
+        robot = {k: _number(rob, k, "robot") for k in ROBOT_FIELDS}
+        for k, v in robot.items():
+            if v <= 0:
+                raise ValueError(f"field 'robot.{k}': must be > 0, got {v}")
+        limit = _number(doc, "torque_limit_nm", "")
+        if limit <= 0:
+            raise ValueError(f"field 'torque_limit_nm': must be > 0, got {limit}")
+        sp = _section(doc, "signal_processing")
+        _no_unknown(sp, PROCESSING_FIELDS, "signal_processing")
+        proc = {k: _number(sp, k, "signal_processing") for k in PROCESSING_FIELDS}
+        for k in ("filter_time_constant_s", "mtt_slew_rate_nm_per_s"):
+            if proc[k] < 0:
+                raise ValueError(f"field 'signal_processing.{k}': must be >= 0, got {proc[k]}")
+        if proc["max_wheel_speed_rad_s"] <= 0:
+            raise ValueError("field 'signal_processing.max_wheel_speed_rad_s': must be > 0")
+        if not 0 < proc["fall_angle_deg"] < 90:
+            raise ValueError("field 'signal_processing.fall_angle_deg': need 0 < angle < 90")
+        prov = doc.get("provenance", {})
+        if not isinstance(prov, dict):
+            raise ValueError("field 'provenance': expected an object")
+        _no_unknown(prov, PROVENANCE_FIELDS, "provenance")
+        return FrozenConfig(
+            mode=mode, dt=dt, gains=gains, yaw_gains=yaw, eta_threshold=eta, alpha=alpha,
+            robot=robot, torque_limit=limit, filter_time_constant=proc["filter_time_constant_s"],
+            mtt_slew_rate=proc["mtt_slew_rate_nm_per_s"],
+            max_wheel_speed=proc["max_wheel_speed_rad_s"], fall_angle_deg=proc["fall_angle_deg"],
+            provenance=dict(prov),
+        )
+
+
+def paper_config(mode: str = "proposed", robot: RobotParams | None = None) -> FrozenConfig:
+    """The paper's controller (§4) as a frozen configuration."""
+    robot = RobotParams() if robot is None else robot
+    doc = {
+        "schema": SCHEMA, "version": VERSION, "mode": mode, "control_period_s": CONTROL_PERIOD,
+        "gains": dict(zip(GAIN_NAMES + YAW_GAIN_NAMES, PAPER_GAINS + PAPER_YAW_GAINS)),
+        "eta_threshold": PAPER_ETA_THRESHOLD, "alpha": PAPER_ALPHA,
+        "robot": {k: float(getattr(robot, k)) for k in ROBOT_FIELDS},
+        "torque_limit_nm": float(robot.torque_max),
+        "signal_processing": {"filter_time_constant_s": 0.0, "mtt_slew_rate_nm_per_s": MTT_SLEW_RATE,
+                              "max_wheel_speed_rad_s": DEFAULT_MAX_WHEEL_SPEED,
+                              "fall_angle_deg": FALL_ANGLE_DEG},
+        "provenance": {"twipjax_version": __version__, "git_commit": None, "source": "paper defaults",
+                       "loss": None, "seed": None},
+    }
+    return FrozenConfig.from_dict(doc)
+
+
+def config_from_params(params, provenance: dict | None = None) -> FrozenConfig:
+    """Freeze validated ``ControllerParams`` (from :mod:`twipjax.control.controller`) at T = 0.
+
+    Only attributes are read, so this module still does not import JAX.
+    """
+    rob = params.model
+    mode = {v: k for k, v in MODES.items()}[int(params.mode)]
+    prov = {"twipjax_version": __version__, "git_commit": None, "source": "unknown", "loss": None,
+            "seed": None}
+    prov.update(provenance or {})
+    doc = {
+        "schema": SCHEMA, "version": VERSION, "mode": mode, "control_period_s": float(params.dt),
+        "gains": dict(zip(GAIN_NAMES + YAW_GAIN_NAMES,
+                          [float(g) for g in params.gains] + [float(g) for g in params.yaw_gains])),
+        "eta_threshold": float(params.eta_threshold), "alpha": float(params.alpha),
+        "robot": {k: float(getattr(rob, k)) for k in ROBOT_FIELDS},
+        "torque_limit_nm": float(rob.torque_max),
+        "signal_processing": {
+            "filter_time_constant_s": float(params.filter_time_constant),
+            "mtt_slew_rate_nm_per_s": float(params.mtt_slew_rate),
+            "max_wheel_speed_rad_s": DEFAULT_MAX_WHEEL_SPEED, "fall_angle_deg": FALL_ANGLE_DEG},
+        "provenance": prov,
+    }
+    return FrozenConfig.from_dict(doc)
+
+
+class FrozenController:
+    """The exact (T = 0) controller, one ``step`` per control period (see the module docstring)."""
+
+    def __init__(self, config: FrozenConfig):
+        self.config = config
+        c = config
+        self._mode = MODES[c.mode]
+        self._beta = c.dt / (c.filter_time_constant + c.dt)
+        rob = c.robot
+        self._k = 2.0 * rob["J_wheel"] / (c.alpha * (rob["m_body"] + 2.0 * rob["m_wheel"]) * rob["r"])
+        self._max_step = c.max_wheel_speed * c.dt
+        self._fall = math.radians(c.fall_angle_deg)
+        self.reset()
+
+    # -- construction -------------------------------------------------------------------------
+    @classmethod
+    def paper(cls, mode: str = "proposed", robot: RobotParams | None = None) -> FrozenController:
+        return cls(paper_config(mode, robot))
+
+    @classmethod
+    def from_dict(cls, doc: Any) -> FrozenController:
+        return cls(FrozenConfig.from_dict(doc))
+
+    @classmethod
+    def load(cls, path: str | Path) -> FrozenController:
+        """Load and validate a JSON file (never pickle)."""
+        return cls.from_dict(read_json(path))
+
+    def save(self, path: str | Path) -> Path:
+        """Write the configuration atomically."""
+        return atomic_write_json(path, self.config.to_dict())
+
+    # -- runtime ------------------------------------------------------------------------------
+    def reset(self, wheel_rate_left: float = 0.0, wheel_rate_right: float = 0.0):
+        """Forget all memory and clear a latched fault; the next ``step`` initialises the filters."""
+        self._started = False
+        self._init_rates = (float(wheel_rate_left), float(wheel_rate_right))
+        self.fault = None
+        self.last_info: dict = {}
+
+    def _start(self, wl, wr, pitch, pitch_rate):
+        dt = self.config.dt
+        rl, rr = self._init_rates
+        self._angle = [wl + pitch - dt * rl, wr + pitch - dt * rr]
+        self._rate = [rl, rr]
+        self._wheel_acc = [0.0, 0.0]
+        self._pitch_rate = pitch_rate
+        self._pitch_acc = 0.0
+        self._chassis_acc = 0.0
+        self._vel_int = 0.0
+        self._yaw_int = 0.0
+        self._started = True
+
+    def _trip(self, reason: str):
+        self.fault = reason
+        self.last_info = {"fault": reason, "u_pitch": 0.0, "u_vel": 0.0, "tau": 0.0,
+                          "tau_max": 0.0, "eta": (0.0, 0.0), "limiter": 0.0}
+        return 0.0, 0.0
+
+    def step(self, v_ref, yaw_rate_ref, wheel_angle_left, wheel_angle_right, pitch, pitch_rate,
+             yaw_rate, imu_ax, imu_az, torque_left, torque_right):
+        """One control period; returns ``(tau_left, tau_right)`` in N·m (see module docstring)."""
+        inputs = (v_ref, yaw_rate_ref, wheel_angle_left, wheel_angle_right, pitch, pitch_rate,
+                  yaw_rate, imu_ax, imu_az, torque_left, torque_right)
+        if self.fault is not None:
+            return self._trip(self.fault)
+        try:
+            values = [float(x) for x in inputs]
+        except (TypeError, ValueError):
+            return self._trip("non-numeric input")
+        if not all(math.isfinite(x) for x in values):
+            return self._trip("non-finite input")
+        (v_ref, yaw_rate_ref, wl, wr, pitch, pitch_rate, yaw_rate, ax, az, tl, tr) = values
+        if abs(pitch) > self._fall:
+            return self._trip("pitch beyond the fall angle")
+        if not self._started:
+            self._start(wl, wr, pitch, pitch_rate)
+        c, rob = self.config, self.config.robot
+        dt, beta, r = c.dt, self._beta, rob["r"]
+        angle = (wl + pitch, wr + pitch)
+        if (abs(angle[0] - self._angle[0]) > self._max_step
+                or abs(angle[1] - self._angle[1]) > self._max_step):
+            return self._trip("encoder jump")
+
+        rate = [(angle[i] - self._angle[i]) / dt for i in range(2)]
+        wacc = [self._wheel_acc[i] + beta * ((rate[i] - self._rate[i]) / dt - self._wheel_acc[i])
+                for i in range(2)]
+        pacc_raw = (pitch_rate - self._pitch_rate) / dt
+        pacc = self._pitch_acc + beta * (pacc_raw - self._pitch_acc)
+        s, co = math.sin(pitch), math.cos(pitch)
+        vdot_raw = ax * co + az * s - rob["l_imu"] * (pacc_raw * co - pitch_rate**2 * s)
+        cacc = self._chassis_acc + beta * (vdot_raw - self._chassis_acc)
+        norm = r * rob["wheel_acc_max"]
+        eta = (abs(cacc - r * wacc[0]) / norm, abs(cacc - r * wacc[1]) / norm)
+
+        v_wheel = r * ((rate[0] + rate[1]) / 2.0)
+        e_v = v_ref - v_wheel
+        vel_int = self._vel_int + dt * e_v
+        kp_th, kd_th, kp_v, ki_v = c.gains
+        u_pitch = kp_th * (0.0 - pitch) + kd_th * (0.0 - pitch_rate)
+        u_vel_cmd = kp_v * e_v + ki_v * vel_int
+        e_yaw = yaw_rate_ref - yaw_rate
+        yaw_int = self._yaw_int + dt * e_yaw
+        u_yaw = c.yaw_gains[0] * e_yaw + c.yaw_gains[1] * yaw_int
+
+        force = ((tl + tr) - 2.0 * rob["J_wheel"] * ((wacc[0] + wacc[1]) / 2.0)) / r  # eq. (10)
+        pendulum = rob["m_body"] * rob["l"] * (pitch_rate**2 * s - pacc * co)
+        tau_max = (self._k + r) * force + self._k * pendulum  # eq. (12)
+
+        mtte = self._mode == MODES["mtte"]
+        if self._mode == MODES["pid"]:
+            gate = 0.0
+        elif mtte:
+            gate = 1.0
+        else:
+            gate = 1.0 if max(eta) - c.eta_threshold > 0 else 0.0
+        limited_input = u_pitch + u_vel_cmd if mtte else u_vel_cmd
+        bound = abs(tau_max) + c.mtt_slew_rate * dt
+        clipped = limited_input - max(limited_input - bound, 0.0) + max(-limited_input - bound, 0.0)
+        limited = gate * clipped + (1.0 - gate) * limited_input
+        tau = limited if mtte else u_pitch + limited
+        lim = c.torque_limit
+        tau_l = min(max(0.5 * (tau - u_yaw), -lim), lim)
+        tau_r = min(max(0.5 * (tau + u_yaw), -lim), lim)
+
+        self._angle = list(angle)
+        self._rate = rate
+        self._wheel_acc = wacc
+        self._pitch_rate = pitch_rate
+        self._pitch_acc = pacc
+        self._chassis_acc = cacc
+        self._vel_int = vel_int
+        self._yaw_int = yaw_int
+        self.last_info = {
+            "fault": None, "u_pitch": u_pitch, "u_vel": tau - u_pitch, "tau": tau,
+            "tau_max": tau_max, "eta": eta, "limiter": gate, "u_yaw": u_yaw, "v_wheel": v_wheel,
+        }
+        return tau_l, tau_r
