@@ -91,21 +91,21 @@ def wheel_slip(kin, robot: RobotParams):
     return centre - robot.r * kin.wheel_rate
 
 
-def simulate(
-    plant_name: str,
-    initial_state,
-    reference: Reference,
-    robot: RobotParams,
-    surface: Surface,
-    controller: ControllerParams,
-    sensors: SensorConfig = IDEAL_SENSORS,
-    key=None,
-    smoothing: ContactSmoothing = EXACT_CONTACT,
-    *,
-    substeps: int = 1,
-    fall_angle: float = FALL_ANGLE,
-) -> Trajectory:
-    """Run the closed loop over the reference profile (``reference.v_ref``: (n,) per period)."""
+class Summary(NamedTuple):
+    """Per-run outcome reduced on the fly by :func:`simulate_summary` (bounded memory)."""
+
+    fell: Any  # () bool, |θ| exceeded the fall angle
+    diverged: Any  # () bool, the state became non-finite (counted as a failure)
+    fall_time: Any  # () s, time of the fall or divergence (the duration if neither)
+    max_abs_pitch: Any  # () rad, up to the fall
+    max_slip: Any  # () m/s, max over both wheels of |slip|, up to the fall
+    tracking_rms: Any  # () m/s, RMS of V − V_ref over the periods before the fall
+    final_x: Any  # () m
+
+
+def _closed_loop(plant_name, initial_state, robot, surface, controller, sensors, key, smoothing,
+                 substeps, fall_angle):
+    """``(carry0, step)`` of the closed loop; ``step(carry, (k, ref)) -> (carry, Trajectory row)``."""
     plant = PLANTS[plant_name]
     dt = controller.dt
     sub_dt = dt / substeps
@@ -127,26 +127,106 @@ def simulate(
             mu_k = contact.mu_k + zeros2
         return state, normal, mu_k
 
-    def body(carry, inputs):
-        state, ctrl, meas, meas_prev, fallen = carry
+    def step(carry, inputs):
+        state, ctrl, meas, meas_prev, stopped = carry
         k, ref = inputs
         delivered = delay(meas, meas_prev, sensors)
         torques, ctrl, info = controller_step(ctrl, delivered, ref, controller)
-        torques = jnp.where(fallen, 0.0, torques)
+        torques = jnp.where(stopped, 0.0, torques)
         new, normal, mu_k = plant_step(state, torques)
-        new = jax.tree.map(lambda a, b: jnp.where(fallen, a, b), state, new)
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(new)]))
+        hold = stopped | ~finite
+        new = jax.tree.map(lambda a, b: jnp.where(hold, a, b), state, new)
         kin = plant.kinematics(state, new, torques, normal, robot, dt)
         meas_new = measure(kin, robot, sensors, jax.random.fold_in(key, k))
-        fallen = fallen | (jnp.abs(kin.pitch) > fall_angle)
-        out = Trajectory(
+        stopped = stopped | ~finite | (jnp.abs(kin.pitch) > fall_angle)
+        row = Trajectory(
             t=(k + 1) * dt, x=kin.x, y=kin.y, yaw=kin.yaw, v=kin.v, pitch=kin.pitch,
             yaw_rate=kin.yaw_rate, wheel_rate=kin.wheel_rate, slip=wheel_slip(kin, robot),
             torque=kin.wheel_torque, normal_force=normal, mu_k=mu_k, v_ref=ref.v_ref,
-            yaw_rate_ref=ref.yaw_rate_ref, fallen=fallen, info=info, measurement=delivered,
+            yaw_rate_ref=ref.yaw_rate_ref, fallen=stopped, info=info, measurement=delivered,
         )
-        return (new, ctrl, meas_new, meas, fallen), out
+        return (new, ctrl, meas_new, meas, stopped), (row, ~finite)
 
-    n = jnp.shape(reference.v_ref)[0]
     carry0 = (initial_state, ctrl0, meas0, meas0, jnp.zeros((), bool))
+    return carry0, step
+
+
+def simulate(
+    plant_name: str,
+    initial_state,
+    reference: Reference,
+    robot: RobotParams,
+    surface: Surface,
+    controller: ControllerParams,
+    sensors: SensorConfig = IDEAL_SENSORS,
+    key=None,
+    smoothing: ContactSmoothing = EXACT_CONTACT,
+    *,
+    substeps: int = 1,
+    fall_angle: float = FALL_ANGLE,
+) -> Trajectory:
+    """Run the closed loop over the reference profile (``reference.v_ref``: (n,) per period)."""
+    carry0, step = _closed_loop(plant_name, initial_state, robot, surface, controller, sensors, key,
+                                smoothing, substeps, fall_angle)
+    n = jnp.shape(reference.v_ref)[0]
+
+    def body(carry, inputs):
+        carry, (row, _) = step(carry, inputs)
+        return carry, row
+
     _, traj = jax.lax.scan(body, carry0, (jnp.arange(n), reference))
     return traj
+
+
+def simulate_summary(
+    plant_name: str,
+    initial_state,
+    reference: Callable,
+    steps: int,
+    robot: RobotParams,
+    surface: Surface,
+    controller: ControllerParams,
+    sensors: SensorConfig = IDEAL_SENSORS,
+    key=None,
+    smoothing: ContactSmoothing = EXACT_CONTACT,
+    *,
+    substeps: int = 1,
+    fall_angle: float = FALL_ANGLE,
+) -> Summary:
+    """The closed loop for ``steps`` periods, reduced to a :class:`Summary` (no trajectory kept).
+
+    ``reference(t) -> Reference`` gives the set-points at time ``t`` (s), so memory does not grow
+    with the horizon.
+    """
+    carry0, step = _closed_loop(plant_name, initial_state, robot, surface, controller, sensors, key,
+                                smoothing, substeps, fall_angle)
+    dt = controller.dt
+    zero = jnp.zeros(())
+    acc0 = (zero, zero, zero, zero, jnp.zeros((), bool), zero, zero)
+
+    def body(state, k):
+        carry, (max_pitch, max_slip, sq_err, alive_steps, diverged, fall_time, last_x) = state
+        was_stopped = carry[4]
+        carry, (row, bad) = step(carry, (k, reference(k * dt)))
+        alive = ~was_stopped  # this period's motion counts, including the fall itself
+        max_pitch = jnp.where(alive, jnp.maximum(max_pitch, jnp.abs(row.pitch)), max_pitch)
+        max_slip = jnp.where(alive, jnp.maximum(max_slip, jnp.max(jnp.abs(row.slip))), max_slip)
+        sq_err = sq_err + jnp.where(alive, (row.v - row.v_ref) ** 2, 0.0)
+        alive_steps = alive_steps + alive
+        fall_time = jnp.where(row.fallen & ~was_stopped, row.t, fall_time)
+        acc = (max_pitch, max_slip, sq_err, alive_steps, diverged | bad, fall_time, row.x)
+        return (carry, acc), None
+
+    (carry, acc), _ = jax.lax.scan(body, (carry0, acc0), jnp.arange(steps))
+    max_pitch, max_slip, sq_err, alive_steps, diverged, fall_time, last_x = acc
+    fell = carry[4] & ~diverged
+    return Summary(
+        fell=fell,
+        diverged=diverged,
+        fall_time=jnp.where(carry[4], fall_time, steps * dt),
+        max_abs_pitch=max_pitch,
+        max_slip=max_slip,
+        tracking_rms=jnp.sqrt(sq_err / jnp.maximum(alive_steps, 1.0)),
+        final_x=last_x,
+    )

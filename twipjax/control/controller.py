@@ -209,6 +209,22 @@ def validate_controller(params: ControllerParams) -> ControllerParams:
     )
 
 
+def params_from_frozen(config, model: RobotParams | None = None) -> ControllerParams:
+    """``ControllerParams`` at T = 0 from a :class:`twipjax.control.frozen.FrozenConfig`.
+
+    ``model`` supplies the robot fields a frozen file does not hold (I_1, I_3, track, ...); the
+    frozen estimator constants and torque limit override it.
+    """
+    base = paper_robot() if model is None else model
+    rob = base._replace(**config.robot, torque_max=config.torque_limit)
+    return validate_controller(ControllerParams(
+        gains=np.array(config.gains), yaw_gains=np.array(config.yaw_gains),
+        eta_threshold=config.eta_threshold, alpha=config.alpha, temperature=0.0,
+        filter_time_constant=config.filter_time_constant, mtt_slew_rate=config.mtt_slew_rate,
+        dt=config.dt, mode=MODES[config.mode], model=rob,
+    ))
+
+
 def init_state(measurement: Measurement, params: ControllerParams, wheel_rate=(0.0, 0.0)):
     """Controller memory before the first period; ``wheel_rate`` (rad/s) is the known initial ω."""
     wheel_rate = jnp.asarray(wheel_rate, dtype=jnp.result_type(float)) + jnp.zeros(2)

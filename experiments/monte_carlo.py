@@ -1,0 +1,282 @@
+"""Batched Monte-Carlo robustness study over friction, reference, robot and sensor uncertainty.
+
+    python experiments/monte_carlo.py --samples N --out DIR [--scenario random|acceleration|...]
+        [--controllers pid,mtte,proposed] [--robot robot.json] [--controller-params frozen.json]
+        [--backend analytic] [--plant longitudinal|full] [--seed S] [--chunk-size C]
+        [--distributions dist.json] [--set field=value ...] [--x64]
+
+One jit, ``vmap`` over the samples of a chunk, the chunk's index array sharded over all local
+devices (``jax.sharding``). Each finished chunk is written atomically to ``DIR/chunks/``; running
+the same command again resumes after the last finished chunk. At the end: ``DIR/summary.json``
+(survival with Wilson 95 % intervals, quantiles, env-steps/s, the resolved configuration),
+``DIR/samples.npz`` (sampled parameters and per-sample outcomes) and two figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import io
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _common import load_robot, provenance  # noqa: E402
+
+from twipjax.control.controller import MODES, paper_controller, params_from_frozen  # noqa: E402
+from twipjax.control.frozen import FrozenController  # noqa: E402
+from twipjax.jsonio import atomic_write_json, atomic_write_text, read_json  # noqa: E402
+from twipjax.optimize import monte_carlo as mc  # noqa: E402
+from twipjax.scenarios import stack  # noqa: E402
+
+SCHEMA = "twipjax.monte_carlo"
+LANES = 32
+
+
+def parse_args(argv):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--samples", type=int, required=True)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--scenario", default="random", choices=mc.SCENARIOS)
+    ap.add_argument("--controllers", default="pid,mtte,proposed")
+    ap.add_argument("--robot", default=None, help="robot JSON (twipjax.robot schema)")
+    ap.add_argument("--controller-params", default=None,
+                    help="frozen_controller.json: replaces the paper's parameters (its mode is kept "
+                         "only if it is among --controllers)")
+    ap.add_argument("--backend", default="analytic", choices=("analytic",))
+    ap.add_argument("--plant", default=None, choices=mc.PLANTS,
+                    help="default: longitudinal, or full when ice may lie under one wheel")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--chunk-size", type=int, default=4096)
+    ap.add_argument("--duration", type=float, default=8.0)
+    ap.add_argument("--distributions", default=None, help="JSON object of distribution overrides")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="override one distribution field, e.g. --set ice_mu_s=[0.1,0.2]")
+    ap.add_argument("--x64", action="store_true", help="float64 (default float32)")
+    ap.add_argument("--max-chunks", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--no-figures", action="store_true")
+    args = ap.parse_args(argv)
+    if args.samples <= 0 or args.chunk_size <= 0:
+        ap.error("--samples and --chunk-size must be positive")
+    return args
+
+
+def resolve(args):
+    overrides = {}
+    if args.distributions:
+        doc = read_json(args.distributions)
+        if not isinstance(doc, dict):
+            raise ValueError(f"{args.distributions}: expected a JSON object of distribution fields")
+        overrides.update(doc)
+    for item in args.set:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set {item!r}: expected FIELD=VALUE")
+        try:
+            overrides[name.strip()] = json.loads(value)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"--set {item!r}: value is not JSON ({e})") from None
+    dist = mc.distributions_from_dict(overrides)
+    names = [c.strip() for c in args.controllers.split(",") if c.strip()]
+    for n in names:
+        if n not in MODES:
+            raise ValueError(f"--controllers: unknown controller {n!r}; expected {sorted(MODES)}")
+    plant = args.plant or ("full" if (dist.one_wheel_prob > 0 or args.scenario == "solo_wheel")
+                           else "longitudinal")
+    if plant == "longitudinal" and (dist.one_wheel_prob > 0 or args.scenario == "solo_wheel"):
+        raise ValueError("ice under one wheel needs --plant full")
+    robot = load_robot(args.robot)
+    frozen = FrozenController.load(args.controller_params).config if args.controller_params else None
+    ctrls = []
+    for n in names:
+        ctrl = paper_controller(n, model=robot)
+        if frozen is not None:
+            ctrl = params_from_frozen(frozen, robot)._replace(mode=MODES[n])
+        ctrls.append(ctrl)
+    config = {
+        "samples": args.samples, "scenario": args.scenario, "controllers": names,
+        "backend": args.backend, "plant": plant, "seed": args.seed, "duration_s": args.duration,
+        "dtype": "float64" if args.x64 else "float32",
+        "distributions": dist._asdict(), "robot": robot._asdict(),
+        "controller_params": [{k: (np.asarray(v).tolist() if k != "model" else None)
+                               for k, v in c._asdict().items()} for c in ctrls],
+        "controller_params_file": args.controller_params,
+    }
+    return config, dist, robot, stack(ctrls)
+
+
+def config_hash(config):
+    return hashlib.sha256(json.dumps(config, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def save_chunk(path: Path, params, outcomes):
+    buf = io.BytesIO()
+    np.savez(buf, **{f"param_{k}": np.asarray(v) for k, v in params._asdict().items()},
+             **{f"out_{k}": np.asarray(v) for k, v in outcomes._asdict().items()})
+    tmp = path.with_suffix(".tmp")
+    tmp.write_bytes(buf.getvalue())
+    tmp.replace(path)
+
+
+def plot(dir_: Path, params, outcomes, names):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    survived = ~(outcomes["out_fell"] | outcomes["out_diverged"])
+    mu_k = params["param_ice_mu_k"]
+    edges = np.linspace(mu_k.min(), mu_k.max() + 1e-9, 11)
+    centres = 0.5 * (edges[1:] + edges[:-1])
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for c, name in enumerate(names):
+        rates, lo, hi = [], [], []
+        for a, b in zip(edges[:-1], edges[1:]):
+            m = (mu_k >= a) & (mu_k < b)
+            k, n = int(survived[m, c].sum()), int(m.sum())
+            rates.append(k / n if n else np.nan)
+            w = mc.wilson_interval(k, n)
+            lo.append(w[0])
+            hi.append(w[1])
+        ax.plot(centres, rates, "o-", label=name)
+        ax.fill_between(centres, lo, hi, alpha=0.15)
+    ax.set(xlabel="ice kinetic friction μ_k", ylabel="survival rate", ylim=(0, 1.02),
+           title="Survival vs ice friction (Wilson 95 % bands)")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(dir_ / "survival_vs_mu_k.png", dpi=110)
+    plt.close(fig)
+    if "proposed" in names:
+        c = names.index("proposed")
+        start = params["param_patch_start"]
+        xe = np.linspace(start.min(), start.max() + 1e-9, 9)
+        grid = np.full((len(edges) - 1, len(xe) - 1), np.nan)
+        for i in range(len(edges) - 1):
+            for j in range(len(xe) - 1):
+                m = ((mu_k >= edges[i]) & (mu_k < edges[i + 1]) & (start >= xe[j])
+                     & (start < xe[j + 1]))
+                if m.any():
+                    grid[i, j] = survived[m, c].mean()
+        fig, ax = plt.subplots(figsize=(6, 4.5))
+        im = ax.imshow(grid, origin="lower", aspect="auto", vmin=0, vmax=1, cmap="viridis",
+                       extent=(xe[0], xe[-1], edges[0], edges[-1]))
+        fig.colorbar(im, label="survival rate")
+        ax.set(xlabel="ice patch start X (m)", ylabel="ice kinetic friction μ_k",
+               title="proposed: survival over (μ_k, patch start)")
+        fig.tight_layout()
+        fig.savefig(dir_ / "survival_heatmap_proposed.png", dpi=110)
+        plt.close(fig)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    jax.config.update("jax_enable_x64", bool(args.x64))
+    config, dist, robot, ctrls = resolve(args)
+    names = config["controllers"]
+    ftype = jnp.float64 if args.x64 else jnp.float32
+    ctrls = jax.tree.map(lambda x: jnp.asarray(x) if np.asarray(x).dtype.kind in "iub"
+                         else jnp.asarray(x, ftype), ctrls)
+    out = args.out
+    chunks_dir = out / "chunks"
+    chunks_dir.mkdir(parents=True, exist_ok=True)
+    digest = config_hash(config)
+    manifest = out / "run.json"
+    if manifest.exists():
+        previous = read_json(manifest)
+        if previous.get("config_hash") != digest:
+            raise SystemExit(f"{out} holds a run with a different configuration "
+                             f"({previous.get('config_hash')} != {digest}); use another --out")
+    else:
+        atomic_write_json(manifest, {"schema": SCHEMA + ".run", "version": 1,
+                                     "config_hash": digest, "config": config})
+
+    devices = jax.local_devices()
+    mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+    # Each device's share is padded to a multiple of LANES: XLA's CPU kernels then take the same
+    # vector code path for every element, so a sample's result is bit-identical whatever the
+    # chunk size and the device count (a ragged tail would use scalar code and differ in the
+    # last bits). Padding samples beyond --samples are computed and dropped.
+    per_device = int(math.ceil(args.chunk_size / len(devices) / LANES) * LANES)
+    chunk = per_device * len(devices)
+    n_chunks = int(math.ceil(args.samples / chunk))
+    run = jax.jit(lambda idx: mc.run_chunk(idx, args.seed, dist, robot, ctrls, config["plant"],
+                                           args.scenario, args.duration))
+
+    done = sorted(int(p.stem.split("_")[1]) for p in chunks_dir.glob("chunk_*.npz"))
+    survived = np.zeros(len(names))
+    seen = 0
+    for i in done:
+        with np.load(chunks_dir / f"chunk_{i:06d}.npz") as z:
+            ok = ~(z["out_fell"] | z["out_diverged"])
+            survived += ok.sum(axis=0)
+            seen += ok.shape[0]
+    steps = int(round(args.duration / 1e-3))
+    bar = tqdm(total=n_chunks, initial=len(done), desc="monte_carlo", unit="chunk")
+    run_time = 0.0
+    new_samples = 0
+    for ci in range(n_chunks):
+        if ci in done:
+            continue
+        if args.max_chunks is not None and new_samples >= args.max_chunks * chunk:
+            break
+        idx = np.arange(ci * chunk, (ci + 1) * chunk, dtype=np.int32)
+        idx_dev = jax.device_put(idx, sharding)
+        t0 = time.time()
+        params, outcomes = jax.block_until_ready(run(idx_dev))
+        run_time += time.time() - t0
+        save_chunk(chunks_dir / f"chunk_{ci:06d}.npz", params, outcomes)
+        ok = ~(np.asarray(outcomes.fell) | np.asarray(outcomes.diverged))
+        survived += ok.sum(axis=0)
+        seen += ok.shape[0]
+        new_samples += chunk
+        bar.set_postfix({n: f"{s / seen:.3f}" for n, s in zip(names, survived)})
+        bar.update()
+    bar.close()
+    finished = sorted(int(p.stem.split("_")[1]) for p in chunks_dir.glob("chunk_*.npz"))
+    if len(finished) < n_chunks:
+        print(f"stopped after {len(finished)}/{n_chunks} chunks; run again to resume")
+        return
+
+    parts = []
+    for i in range(n_chunks):
+        with np.load(chunks_dir / f"chunk_{i:06d}.npz") as z:
+            parts.append({k: z[k] for k in z.files})
+    data = {k: np.concatenate([p[k] for p in parts])[: args.samples] for k in parts[0]}
+    outcomes = {k[4:]: v for k, v in data.items() if k.startswith("out_")}
+    stats = mc.summarize(outcomes, names)
+    env_steps = new_samples * len(names) * steps
+    summary = {
+        "schema": SCHEMA, "version": 1, "controllers": stats,
+        "env_steps_per_s": (env_steps / run_time) if run_time > 0 else None,
+        "env_steps_per_s_note": "this invocation's chunks only, compile included in the first",
+        "devices": [str(d) for d in devices], "chunk_size": chunk,
+        "config": config, "config_hash": digest, "provenance": provenance(),
+    }
+    atomic_write_json(out / "summary.json", summary)
+    buf = io.BytesIO()
+    np.savez(buf, controllers=np.array(names), **data)
+    tmp = out / "samples.npz.tmp"
+    tmp.write_bytes(buf.getvalue())
+    tmp.replace(out / "samples.npz")
+    if not args.no_figures:
+        plot(out, data, data, names)
+    for n in names:
+        s = stats[n]
+        lo, hi = s["survival_wilson95"]
+        print(f"{n:9s} survival {s['survival_rate']:.4f} [{lo:.4f}, {hi:.4f}]  diverged {s['diverged']}")
+    atomic_write_text(out / "DONE", "ok\n")
+    print(f"wrote {out}/summary.json, samples.npz and figures")
+
+
+if __name__ == "__main__":
+    main()
