@@ -94,7 +94,7 @@ def test_survival_is_monotone_in_friction():
             m = (mu_k >= a) & (mu_k < b)
             k, n = int(survived[m, c].sum()), int(m.sum())
             rates.append((k / n, mc.wilson_interval(k, n)))
-        for (r0, w0), (r1, w1) in zip(rates, rates[1:]):
+        for (_, w0), (_, w1) in zip(rates, rates[1:]):
             assert w1[1] >= w0[0], (name, rates)  # more friction never hurts beyond sampling error
         assert rates[-1][0] >= rates[0][0], (name, rates)
     assert survived[mu_k < edges[1], 0].mean() < 0.95  # the low-friction third is hard for pid
