@@ -10,6 +10,7 @@ from twipjax.dynamics.sensors import (
     PlantKinematics,
     delay,
     ideal_measurement,
+    imu_acceleration,
     measure,
     quantize,
     realistic_sensors,
@@ -20,13 +21,15 @@ P = paper_robot()
 
 def random_kinematics(key, vertical=True):
     k = jax.random.normal(key, (12,))
-    return PlantKinematics(
+    kin = PlantKinematics(
         x=k[0], y=k[1], yaw=0.1 * k[2], v=k[3], chassis_acc=3 * k[4],
         vertical_acc=(5 * k[5] if vertical else 0.0), pitch=0.4 * k[6], pitch_rate=2 * k[7],
         pitch_acc=20 * k[8], yaw_rate=k[9], wheel_angle=jnp.stack([k[10], k[11]]),
         wheel_rate=jnp.stack([k[3], k[3]]) / P.r, wheel_torque=jnp.array([1.0, -2.0]),
-        airborne=False,
+        airborne=False, imu_acc=jnp.zeros(2),
     )
+    return kin._replace(imu_acc=imu_acceleration(kin.pitch, kin.pitch_rate, kin.pitch_acc,
+                                                 kin.chassis_acc, kin.vertical_acc, P.l_imu, P.g))
 
 
 def test_imu_follows_eq_7(key):
@@ -38,9 +41,8 @@ def test_imu_follows_eq_7(key):
             float(P.l_imu * ddth + P.g * jnp.sin(th) + vdot * jnp.cos(th)), rel=1e-12)
         assert float(a[1]) == pytest.approx(
             float(-P.l_imu * dth**2 - P.g * jnp.cos(th) + vdot * jnp.sin(th)), rel=1e-12)
-    upright = random_kinematics(key)._replace(
-        pitch=0.0, pitch_rate=0.0, pitch_acc=0.0, chassis_acc=0.0, vertical_acc=0.0)
-    np.testing.assert_allclose(ideal_measurement(upright, P).imu_acc, [0.0, -P.g], atol=1e-15)
+    np.testing.assert_allclose(imu_acceleration(0.0, 0.0, 0.0, 0.0, 0.0, P.l_imu, P.g),
+                               [0.0, -P.g], atol=1e-15)
 
 
 def test_perfect_sensors_invert_to_true_chassis_acceleration(key):

@@ -57,7 +57,7 @@ import jax.numpy as jnp
 
 from twipjax.dynamics.friction import EXACT_CONTACT, ContactSmoothing, friction_impulse
 from twipjax.dynamics.params import RobotParams
-from twipjax.dynamics.sensors import PlantKinematics
+from twipjax.dynamics.sensors import PlantKinematics, imu_acceleration
 from twipjax.dynamics.surface import Surface, friction_at, ground_height
 
 PGS_ITERATIONS = 12
@@ -268,12 +268,13 @@ def kinematics(prev: FullState, new: FullState, wheel_torques, normal_force,
     """What the sensors see after the step ``prev -> new`` (accelerations of that step)."""
     e_f, _ = _frames(new.q[YAW])
     acc = (new.qd - prev.qd) / dt
+    chassis_acc = jnp.dot(e_f[:2], acc[:2])
     return PlantKinematics(
         x=new.q[X],
         y=new.q[Y],
         yaw=new.q[YAW],
         v=jnp.dot(e_f[:2], new.qd[:2]),
-        chassis_acc=jnp.dot(e_f[:2], acc[:2]),
+        chassis_acc=chassis_acc,
         vertical_acc=acc[Z],
         pitch=new.q[PITCH],
         pitch_rate=new.qd[PITCH],
@@ -283,4 +284,6 @@ def kinematics(prev: FullState, new: FullState, wheel_torques, normal_force,
         wheel_rate=new.qd[WHEEL_L:],
         wheel_torque=jnp.clip(wheel_torques, -params.torque_max, params.torque_max),
         airborne=normal_force <= 0.0,
+        imu_acc=imu_acceleration(new.q[PITCH], new.qd[PITCH], acc[PITCH], chassis_acc, acc[Z],
+                                 params.l_imu, params.g),
     )

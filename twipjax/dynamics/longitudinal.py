@@ -39,7 +39,7 @@ import jax.numpy as jnp
 
 from twipjax.dynamics.friction import EXACT_CONTACT, ContactSmoothing, friction_impulse
 from twipjax.dynamics.params import RobotParams
-from twipjax.dynamics.sensors import PlantKinematics
+from twipjax.dynamics.sensors import PlantKinematics, imu_acceleration
 from twipjax.dynamics.surface import Surface, friction_at
 
 NORMAL_SWEEPS = 6
@@ -178,19 +178,23 @@ def kinematics(prev: LongitudinalState, new: LongitudinalState, wheel_torques, n
                params: RobotParams, dt: float = 1e-3) -> PlantKinematics:
     """What the sensors see after the step ``prev -> new`` (accelerations of that step)."""
     zero = jnp.zeros_like(new.x)
+    chassis_acc = (new.v - prev.v) / dt
+    pitch_acc = (new.pitch_rate - prev.pitch_rate) / dt
     return PlantKinematics(
         x=new.x,
         y=zero,
         yaw=zero,
         v=new.v,
-        chassis_acc=(new.v - prev.v) / dt,
+        chassis_acc=chassis_acc,
         vertical_acc=zero,
         pitch=new.pitch,
         pitch_rate=new.pitch_rate,
-        pitch_acc=(new.pitch_rate - prev.pitch_rate) / dt,
+        pitch_acc=pitch_acc,
         yaw_rate=zero,
         wheel_angle=jnp.stack([new.wheel_angle, new.wheel_angle]),
         wheel_rate=jnp.stack([new.wheel_rate, new.wheel_rate]),
         wheel_torque=jnp.clip(wheel_torques, -params.torque_max, params.torque_max),
         airborne=normal_force <= 0.0,
+        imu_acc=imu_acceleration(new.pitch, new.pitch_rate, pitch_acc, chassis_acc, zero,
+                                 params.l_imu, params.g),
     )

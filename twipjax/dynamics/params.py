@@ -31,7 +31,8 @@ reasoned defaults for a 22 kg, 0.127 m-wheel research TWIP:
 * ``torque_max = 15`` N·m per wheel. With these two values the paper's ω̇_max is reproduced as the
   wheel acceleration that both motors at their limit produce from upright rest on a gripping floor
   (the no-slip eq. 1): ``2 τ_max c₃ / (c₁ r) = 184`` rad/s² against the paper's 183.3.
-* ``K_wheel = 0.01``: m_W r²/4 for the wheel, plus a little for the tyre.
+* ``K_wheel = 0.0135``: the diametral inertia of the same wheel: J_W/2 (a thin disc) plus its
+  0.06 m width, m_W w²/12; it satisfies the triangle inequality 2 K_W >= J_W of a real body.
 * ``track = 0.44`` m.
 
 Sign conventions: pitch θ is positive for a forward lean; wheel angles and torques are positive
@@ -62,7 +63,7 @@ class RobotParams(NamedTuple):
     I_roll: Any = 0.53
     I_yaw: Any = 0.29
     J_wheel: Any = 0.025
-    K_wheel: Any = 0.01
+    K_wheel: Any = 0.0135
     track: Any = 0.44
     torque_max: Any = 15.0
     g: Any = 9.81

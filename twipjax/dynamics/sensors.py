@@ -56,6 +56,7 @@ class PlantKinematics(NamedTuple):
     wheel_rate: Any  # (2,) rad/s
     wheel_torque: Any  # (2,) N·m, applied (after saturation)
     airborne: Any  # () bool, no normal force
+    imu_acc: Any  # (2,) m/s², what the IMU reads in the eq. (7) convention
 
 
 class Measurement(NamedTuple):
@@ -103,18 +104,28 @@ def realistic_sensors() -> SensorConfig:
     )
 
 
-def imu_acceleration(kin: PlantKinematics, l_imu, g):
+def imu_acceleration(pitch, pitch_rate, pitch_acc, chassis_acc, vertical_acc, l_imu, g):
     """(2,) IMU accelerations ``(a_x, a_z)``, eq. (7) with the axle's vertical acceleration."""
-    s, c = jnp.sin(kin.pitch), jnp.cos(kin.pitch)
-    a_x = l_imu * kin.pitch_acc + g * s + kin.chassis_acc * c - kin.vertical_acc * s
-    a_z = -l_imu * kin.pitch_rate**2 - g * c + kin.chassis_acc * s + kin.vertical_acc * c
+    s, c = jnp.sin(pitch), jnp.cos(pitch)
+    a_x = l_imu * pitch_acc + g * s + chassis_acc * c - vertical_acc * s
+    a_z = -l_imu * pitch_rate**2 - g * c + chassis_acc * s + vertical_acc * c
     return jnp.stack([a_x, a_z])
+
+
+def eq7_from_specific_force(specific_force, pitch, g):
+    """(2,) eq.-(7) reading from a physical accelerometer's specific force ``(f_x, f_z)``.
+
+    A physical accelerometer reports acceleration minus gravity (+g up at rest); eq. (7) adds
+    gravity instead: ``a_x = f_x + 2 g sinθ``, ``a_z = f_z − 2 g cosθ``.
+    """
+    return jnp.stack([specific_force[0] + 2.0 * g * jnp.sin(pitch),
+                      specific_force[1] - 2.0 * g * jnp.cos(pitch)])
 
 
 def ideal_measurement(kin: PlantKinematics, params: RobotParams) -> Measurement:
     """Readings of perfect sensors."""
     return Measurement(
-        imu_acc=imu_acceleration(kin, params.l_imu, params.g),
+        imu_acc=kin.imu_acc,
         pitch=kin.pitch,
         pitch_rate=kin.pitch_rate,
         yaw_rate=kin.yaw_rate,
