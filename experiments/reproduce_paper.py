@@ -32,7 +32,7 @@ from twipjax.optimize.paper_outcomes import PAPER_REPORTED  # noqa: E402
 from twipjax.scenarios import DURATION, SCENARIOS, paper_scenario  # noqa: E402
 from twipjax.sim import FALL_ANGLE  # noqa: E402
 
-BACKENDS = ("analytic",)
+BACKENDS = {"analytic": "full", "mjx": "mjx"}
 
 
 def event_index(info, traj_x):
@@ -118,8 +118,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--out", required=True, type=Path)
     ap.add_argument("--robot", default=None, help="robot JSON (twipjax.robot schema)")
-    ap.add_argument("--backend", default="analytic", choices=BACKENDS,
-                    help="plant model (the MJX backend is a separate issue)")
+    ap.add_argument("--backend", default="analytic", choices=sorted(BACKENDS),
+                    help="analytic: the full twipjax model; mjx: MuJoCo MJX soft contacts")
     ap.add_argument("--no-figures", action="store_true")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
@@ -128,10 +128,11 @@ def main(argv=None):
 
     robot = load_robot(args.robot)
     infos = {name: paper_scenario(name, robot)[1] for name in SCENARIOS}
-    cases, data, ctrl = reproduce.grid(robot)
+    plant = BACKENDS[args.backend]
+    cases, data, ctrl = reproduce.grid(robot, plant=plant)
     bar.set_postfix_str("compile + simulate 12 runs")
     bar.update()
-    run = jax.jit(lambda d, c: reproduce.simulate_grid(robot, d, c))
+    run = jax.jit(lambda d, c: reproduce.simulate_grid(robot, d, c, plant=plant))
     traj = jax.block_until_ready(run(data, ctrl))
     if any(not bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(traj)):
         raise FloatingPointError("a run produced NaN or inf; refusing to write results")
@@ -165,7 +166,7 @@ def main(argv=None):
         })
     config = {
         "backend": args.backend,
-        "plant": "full",
+        "plant": plant,
         "duration_s": DURATION,
         "control_period_s": 1e-3,
         "fall_angle_deg": math.degrees(FALL_ANGLE),

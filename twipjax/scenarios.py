@@ -43,7 +43,7 @@ class ScenarioData(NamedTuple):
 
     surface: Surface
     reference: Reference  # each (n,)
-    initial_state: full.FullState
+    initial_state: Any  # full.FullState, or mjx.Data for the MJX plants
 
 
 class ScenarioInfo(NamedTuple):
@@ -67,9 +67,9 @@ def _layout(name: str, ice_scale: float):
 
 
 def paper_scenario(name: str, robot: RobotParams, *, dt: float = 1e-3, duration: float = DURATION,
-                   ice_scale: float = 1.0, ice: tuple[float, float] = ICE,
+                   ice_scale: float = 1.0, ice: tuple[float, float] = ICE, plant: str = "full",
                    ) -> tuple[ScenarioData, ScenarioInfo]:
-    """Build one scenario; raises ``ValueError`` for an unknown name."""
+    """Build one scenario for ``plant`` (``"full"`` or an MJX plant); ``ValueError`` if unknown."""
     sections, step_x = _layout(name, ice_scale)
     patches = [Patch(a, b, *ice, y_min=0.0 if lane == "left" else -np.inf)
                for a, b, lane in sections]
@@ -86,10 +86,20 @@ def paper_scenario(name: str, robot: RobotParams, *, dt: float = 1e-3, duration:
     else:
         v_ref, v0 = np.ones(n), 0.0
     ground = STEP_HEIGHT if step_x is not None else 0.0
+    if plant == "full":
+        initial = full.rolling_state(robot, v=v0, ground=ground)
+    elif plant in ("mjx", "mjx_grad"):
+        from twipjax.dynamics import mjx_plant
+
+        options = mjx_plant.DEFAULT_OPTIONS if plant == "mjx" else mjx_plant.GRADIENT_OPTIONS
+        initial = mjx_plant.rolling_state(robot, v=v0, ground=ground, surface=surface,
+                                          options=options)
+    else:
+        raise ValueError(f"paper scenarios run on 'full' or an MJX plant, not {plant!r}")
     data = ScenarioData(
         surface=surface,
         reference=Reference(jnp.asarray(v_ref), jnp.zeros(n)),
-        initial_state=full.rolling_state(robot, v=v0, ground=ground),
+        initial_state=initial,
     )
     return data, ScenarioInfo(name, tuple(sections), step_x)
 

@@ -60,6 +60,20 @@ PLANTS = {
     "longitudinal": Plant(longitudinal.step_with_contact, longitudinal.kinematics),
     "full": Plant(full.step_with_contact, full.kinematics),
 }
+MJX_PLANTS = ("mjx", "mjx_grad")
+"""MuJoCo MJX backends (imported on first use): forward settings, and reverse-mode settings."""
+
+
+def get_plant(name: str) -> Plant:
+    """The plant registered under ``name``; raises ``ValueError`` for an unknown name."""
+    if name in PLANTS:
+        return PLANTS[name]
+    if name in MJX_PLANTS:
+        from twipjax.dynamics import mjx_plant
+
+        options = mjx_plant.DEFAULT_OPTIONS if name == "mjx" else mjx_plant.GRADIENT_OPTIONS
+        return Plant(mjx_plant.options_step(options), mjx_plant.kinematics)
+    raise ValueError(f"unknown plant {name!r}; expected one of {sorted(PLANTS) + list(MJX_PLANTS)}")
 
 
 class Trajectory(NamedTuple):
@@ -106,7 +120,7 @@ class Summary(NamedTuple):
 def _closed_loop(plant_name, initial_state, robot, surface, controller, sensors, key, smoothing,
                  substeps, fall_angle):
     """``(carry0, step)`` of the closed loop; ``step(carry, (k, ref)) -> (carry, Trajectory row)``."""
-    plant = PLANTS[plant_name]
+    plant = get_plant(plant_name)
     dt = controller.dt
     sub_dt = dt / substeps
     if key is None:

@@ -19,12 +19,12 @@ CONTROLLERS = tuple(MODES)
 
 
 def grid(robot: RobotParams, scenarios=SCENARIOS, controllers=CONTROLLERS, *, ice_scale=1.0,
-         ice=ICE, controller_overrides=None):
+         ice=ICE, controller_overrides=None, plant="full"):
     """Host-side inputs: ``(cases, data, ctrl)`` with ``cases`` a list of (scenario, controller)."""
     overrides = controller_overrides or {}
     cases, data, ctrl = [], [], []
     for name in scenarios:
-        d, _ = paper_scenario(name, robot, ice_scale=ice_scale, ice=ice)
+        d, _ = paper_scenario(name, robot, ice_scale=ice_scale, ice=ice, plant=plant)
         for mode in controllers:
             cases.append((name, mode))
             data.append(d)
@@ -32,11 +32,12 @@ def grid(robot: RobotParams, scenarios=SCENARIOS, controllers=CONTROLLERS, *, ic
     return cases, stack(data), stack(ctrl)
 
 
-def simulate_grid(robot: RobotParams, data, ctrl, sensors: SensorConfig = IDEAL_SENSORS, key=None):
-    """Vmapped :func:`twipjax.sim.simulate` on the full model over the leading axis of inputs."""
+def simulate_grid(robot: RobotParams, data, ctrl, sensors: SensorConfig = IDEAL_SENSORS, key=None,
+                  plant="full"):
+    """Vmapped :func:`twipjax.sim.simulate` over the leading axis of the inputs."""
     key = jax.random.PRNGKey(0) if key is None else key
 
     def one(d, c):
-        return sim.simulate("full", d.initial_state, d.reference, robot, d.surface, c, sensors, key)
+        return sim.simulate(plant, d.initial_state, d.reference, robot, d.surface, c, sensors, key)
 
     return jax.vmap(one)(data, ctrl)

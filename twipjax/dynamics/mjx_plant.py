@@ -1,0 +1,222 @@
+"""The MJX contact backend: the TWIP of :mod:`twipjax.dynamics.mjcf` stepped by ``mujoco.mjx``.
+
+It has the analytic plants' interface, so ``sim.simulate("mjx", ...)`` runs the same controller,
+scenario or study on MuJoCo's soft-contact physics:
+
+* ``step_with_contact(data, wheel_torques, robot, surface, smoothing, dt=...) -> (data, info)``
+* ``kinematics(prev, new, wheel_torques, normal_force, robot, dt) -> PlantKinematics``
+
+The state is an ``mjx.Data``. One compiled base model serves every robot and every surface: each
+step writes the robot's masses, inertias, lengths and limits and the surface's plate/platform
+layout and friction into the model's arrays (``geom_pos``, ``geom_size``, ``geom_friction``,
+``body_mass``, ...), so friction and patch layout vary per environment under ``vmap`` with no
+recompile. ``smoothing`` is ignored (MuJoCo's contacts are soft already).
+
+Frames against eq. (7): the IMU site's frame is the pendulum frame (x forward along the body,
+z along the body axis, y left). MuJoCo's accelerometer reports the specific force (acceleration
+minus gravity, +g up at rest); it is mapped to the eq. (7) convention by
+``a_x = f_x + 2 g sinθ``, ``a_z = f_z − 2 g cosθ``. The gyro's y component is θ̇. The hinge angles
+are relative to the pendulum, as the robot's encoders; absolute wheel angle = hinge + θ. Pitch
+and yaw come from the free joint's quaternion (pitch = lean of the body axis along the heading).
+
+Settings (``MjxOptions``; static): ``iterations``/``ls_iterations`` of the Newton solver and the
+friction mapping (``friction_blend``, see :mod:`twipjax.dynamics.mjcf`). **Reverse-mode
+gradients need ``iterations = 1``**: with more, MJX's solver runs a ``lax.while_loop`` that
+``jax.grad`` cannot differentiate; the ``"mjx_grad"`` plant uses ``GRADIENT_OPTIONS``.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from twipjax.dynamics.mjcf import mj_model, terrain_geoms
+from twipjax.dynamics.params import RobotParams, paper_robot
+from twipjax.dynamics.sensors import PlantKinematics, eq7_from_specific_force
+from twipjax.dynamics.surface import MAX_PATCHES, Surface, friction_at, make_surface
+
+
+class MjxOptions(NamedTuple):
+    iterations: int = 4
+    ls_iterations: int = 8
+    friction_blend: float = 0.0
+    dt: float = 1e-3
+
+
+DEFAULT_OPTIONS = MjxOptions()
+GRADIENT_OPTIONS = MjxOptions(iterations=1, ls_iterations=4)
+
+# geom and body indices of the generated model (see mjcf.mjcf_xml)
+FLOOR, PLATES, PLATFORM = 0, slice(1, 1 + MAX_PATCHES), 1 + MAX_PATCHES
+WHEEL_CONTACTS = (2 + MAX_PATCHES + 1, 2 + MAX_PATCHES + 3)
+PENDULUM, WHEEL_L, WHEEL_R = 1, 2, 3
+
+
+class MjxContactInfo(NamedTuple):
+    normal_force: Any  # () N, total (estimated from the chassis' vertical momentum)
+    mu_k: Any  # (2,) the paper-table kinetic coefficient under each wheel
+
+
+@functools.lru_cache(maxsize=8)
+def base_model(options: MjxOptions = DEFAULT_OPTIONS):
+    """``(mujoco.MjModel, mjx.Model)`` compiled once per options (a paper robot on a template)."""
+
+    with jax.ensure_compile_time_eval():  # host-side, even when first called under jit
+        return _build(options)
+
+
+def _build(options):
+    from mujoco import mjx
+
+    template = make_surface(step_x=0.0, step_height=0.15)  # platform geom present in the layout
+    m = mj_model(paper_robot(), template, dt=options.dt, friction_blend=options.friction_blend,
+                 iterations=options.iterations, ls_iterations=options.ls_iterations)
+    # a generous bounding radius for the terrain boxes, whose sizes change per environment
+    m.geom_rbound[FLOOR + 1:PLATFORM + 1] = 1.0e4
+    return m, mjx.put_model(m), _resting_penetration(m)
+
+
+def _resting_penetration(m) -> float:
+    """Depth (m) at which MuJoCo's soft contact carries the robot's weight, measured natively.
+
+    :func:`rolling_state` starts the axle this much below ``r`` so that a run does not begin with
+    a 1 mm drop onto the floor.
+    """
+    import mujoco
+
+    d = mujoco.MjData(m)
+    d.qpos[2] = m.geom_size[WHEEL_CONTACTS[0], 0]
+    d.qpos[0] = 50.0  # on the floor, past the template's platform
+    for _ in range(150):  # 0.15 s: the contact settles (time constant 0.02 s), the body barely tips
+        mujoco.mj_step(m, d)
+    return float(m.geom_size[WHEEL_CONTACTS[0], 0] - d.qpos[2])
+
+
+def model_for(robot: RobotParams, surface: Surface, options: MjxOptions = DEFAULT_OPTIONS):
+    """The base MJX model with this robot and this surface written into its arrays."""
+    _, mx, _ = base_model(options)
+    plate_pos, plate_size, plate_mu, pf_pos, pf_size, floor_mu = terrain_geoms(
+        surface, options.friction_blend)
+    geom_pos = mx.geom_pos.at[PLATES].set(plate_pos).at[PLATFORM].set(pf_pos)
+    geom_size = mx.geom_size.at[PLATES].set(plate_size).at[PLATFORM].set(pf_size)
+    for g in WHEEL_CONTACTS:
+        geom_size = geom_size.at[g, 0].set(robot.r)
+    friction = mx.geom_friction.at[FLOOR, 0].set(floor_mu).at[PLATES, 0].set(plate_mu)
+    friction = friction.at[PLATFORM, 0].set(floor_mu)
+    half = 0.5 * robot.track
+    body_mass = mx.body_mass.at[PENDULUM].set(robot.m_body).at[WHEEL_L].set(robot.m_wheel)
+    body_mass = body_mass.at[WHEEL_R].set(robot.m_wheel)
+    wheel_inertia = jnp.stack([robot.K_wheel, robot.J_wheel, robot.K_wheel])
+    body_inertia = mx.body_inertia.at[PENDULUM].set(
+        jnp.stack([robot.I_roll, robot.I_pitch, robot.I_yaw])).at[WHEEL_L].set(wheel_inertia)
+    body_inertia = body_inertia.at[WHEEL_R].set(wheel_inertia)
+    body_ipos = mx.body_ipos.at[PENDULUM, 2].set(robot.l)
+    body_pos = mx.body_pos.at[WHEEL_L, 1].set(half).at[WHEEL_R, 1].set(-half)
+    site_pos = mx.site_pos.at[0, 2].set(robot.l_imu)
+    ctrlrange = jnp.stack([-robot.torque_max, robot.torque_max]) * jnp.ones((2, 1))
+    return mx.replace(
+        geom_pos=geom_pos, geom_size=geom_size, geom_friction=friction, body_mass=body_mass,
+        body_inertia=body_inertia, body_ipos=body_ipos, body_pos=body_pos, site_pos=site_pos,
+        actuator_ctrlrange=ctrlrange,
+    )
+
+
+def _quat(pitch, yaw):
+    """Quaternion (w, x, y, z) of yaw about z then pitch about the body's y axis."""
+    cy, sy = jnp.cos(0.5 * yaw), jnp.sin(0.5 * yaw)
+    cp, sp = jnp.cos(0.5 * pitch), jnp.sin(0.5 * pitch)
+    return jnp.stack([cy * cp, -sy * sp, cy * sp, sy * cp])
+
+
+def rolling_state(robot: RobotParams, x=0.0, y=0.0, yaw=0.0, pitch=0.0, v=0.0, pitch_rate=0.0,
+                  yaw_rate=0.0, ground=0.0, surface: Surface | None = None,
+                  options: MjxOptions = DEFAULT_OPTIONS):
+    """An ``mjx.Data`` resting on ground of height ``ground`` and rolling without slip at ``v``."""
+    from mujoco import mjx
+
+    surface = make_surface() if surface is None else surface
+    mx = model_for(robot, surface, options)
+    sink = base_model(options)[2]
+    half = 0.5 * robot.track
+    z = jnp.zeros(())
+    qpos = jnp.concatenate([jnp.stack([z + x, z + y, z + robot.r + ground - sink]),
+                            _quat(z + pitch, z + yaw),
+                            jnp.zeros(2)])
+    qvel = jnp.stack([
+        z + v * jnp.cos(yaw), z + v * jnp.sin(yaw), z,
+        z, z + pitch_rate, z + yaw_rate,  # body-frame angular velocity (exact for yaw = 0 lean)
+        (v - half * yaw_rate) / robot.r - pitch_rate, (v + half * yaw_rate) / robot.r - pitch_rate,
+    ])
+    data = mjx.make_data(mx).replace(qpos=qpos, qvel=qvel)
+    return mjx.forward(mx, data)
+
+
+def attitude(qpos):
+    """``(pitch, yaw)`` from the free joint's quaternion."""
+    w, qx, qy, qz = qpos[3], qpos[4], qpos[5], qpos[6]
+    # body axes in world coordinates (columns of the rotation matrix)
+    y_b = jnp.stack([2 * (qx * qy - w * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz + w * qx)])
+    z_b = jnp.stack([2 * (qx * qz + w * qy), 2 * (qy * qz - w * qx), 1 - 2 * (qx * qx + qy * qy)])
+    yaw = jnp.arctan2(-y_b[0], y_b[1])
+    forward = z_b[0] * jnp.cos(yaw) + z_b[1] * jnp.sin(yaw)
+    return jnp.arctan2(forward, z_b[2]), yaw
+
+
+def _world_rates(data):
+    """``(v, vz, pitch_rate, yaw_rate)``: forward and vertical axle speed, body rates."""
+    pitch, yaw = attitude(data.qpos)
+    v = data.qvel[0] * jnp.cos(yaw) + data.qvel[1] * jnp.sin(yaw)
+    w_body = data.qvel[3:6]
+    yaw_rate = -jnp.sin(pitch) * w_body[0] + jnp.cos(pitch) * w_body[2]
+    return pitch, yaw, v, data.qvel[2], w_body[1], yaw_rate
+
+
+def step_with_contact(data, wheel_torques, robot: RobotParams, surface: Surface, smoothing=None, *,
+                      dt: float = 1e-3, options: MjxOptions = DEFAULT_OPTIONS):
+    """One ``mjx.step`` of length ``options.dt`` (must equal ``dt``) with the torques applied."""
+    from mujoco import mjx
+
+    if isinstance(dt, (int, float)) and abs(dt - options.dt) > 1e-15:
+        raise ValueError(f"the MJX model's timestep is {options.dt} s, the caller asked for {dt} s")
+    mx = model_for(robot, surface, options)
+    tau = jnp.clip(wheel_torques, -robot.torque_max, robot.torque_max)
+    new = mjx.step(mx, data.replace(ctrl=tau))
+    pitch0, _, _, vz0, pr0, _ = _world_rates(data)
+    pitch1, yaw1, _, vz1, pr1, _ = _world_rates(new)
+    airborne = jnp.all(new.contact.dist > 1e-3)
+    m_t = robot.m_body + 2.0 * robot.m_wheel
+    pitch_acc = (pr1 - pr0) / dt
+    normal = (m_t * (robot.g + (vz1 - vz0) / dt)
+              - robot.m_body * robot.l * (pitch_acc * jnp.sin(pitch1) + pr1**2 * jnp.cos(pitch1)))
+    half = 0.5 * robot.track
+    cx, cy = new.qpos[0], new.qpos[1]
+    sl, cl = jnp.sin(yaw1), jnp.cos(yaw1)
+    mu_l = friction_at(surface, cx - half * sl, cy + half * cl)[1]
+    mu_r = friction_at(surface, cx + half * sl, cy - half * cl)[1]
+    return new, MjxContactInfo(jnp.where(airborne, 0.0, normal), jnp.stack([mu_l, mu_r]))
+
+
+def kinematics(prev, new, wheel_torques, normal_force, robot: RobotParams,
+               dt: float = 1e-3) -> PlantKinematics:
+    """What the sensors see after the step; the IMU reading is MuJoCo's accelerometer."""
+    _, _, v0, vz0, pr0, _ = _world_rates(prev)
+    pitch, yaw, v, vz, pr, yaw_rate = _world_rates(new)
+    hinge, hinge_rate = new.qpos[7:9], new.qvel[6:8]
+    specific_force = jnp.stack([new.sensordata[0], new.sensordata[2]])
+    return PlantKinematics(
+        x=new.qpos[0], y=new.qpos[1], yaw=yaw, v=v, chassis_acc=(v - v0) / dt,
+        vertical_acc=(vz - vz0) / dt, pitch=pitch, pitch_rate=pr, pitch_acc=(pr - pr0) / dt,
+        yaw_rate=yaw_rate, wheel_angle=hinge + pitch, wheel_rate=hinge_rate + pr,
+        wheel_torque=jnp.clip(wheel_torques, -robot.torque_max, robot.torque_max),
+        airborne=normal_force <= 0.0,
+        imu_acc=eq7_from_specific_force(specific_force, pitch, robot.g),
+    )
+
+
+def options_step(options: MjxOptions):
+    """``step_with_contact`` bound to these options (for the plant registry)."""
+    return functools.partial(step_with_contact, options=options)
+
