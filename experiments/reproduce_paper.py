@@ -32,7 +32,7 @@ from twipjax.optimize.paper_outcomes import PAPER_REPORTED  # noqa: E402
 from twipjax.scenarios import DURATION, SCENARIOS, paper_scenario  # noqa: E402
 from twipjax.sim import FALL_ANGLE  # noqa: E402
 
-BACKENDS = {"analytic": "full", "mjx": "mjx"}
+BACKENDS = {"analytic": "full", "mjx": "mjx", "mjx_static": "mjx_static"}
 
 
 def event_index(info, traj_x):
@@ -119,7 +119,8 @@ def main(argv=None):
     ap.add_argument("--out", required=True, type=Path)
     ap.add_argument("--robot", default=None, help="robot JSON (twipjax.robot schema)")
     ap.add_argument("--backend", default="analytic", choices=sorted(BACKENDS),
-                    help="analytic: the full twipjax model; mjx: MuJoCo MJX soft contacts")
+                    help="analytic: the full twipjax model; mjx: MuJoCo MJX soft contacts with "
+                         "μ = μ_k; mjx_static: the same with μ = μ_s")
     ap.add_argument("--no-figures", action="store_true")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)

@@ -88,10 +88,10 @@ def paper_scenario(name: str, robot: RobotParams, *, dt: float = 1e-3, duration:
     ground = STEP_HEIGHT if step_x is not None else 0.0
     if plant == "full":
         initial = full.rolling_state(robot, v=v0, ground=ground)
-    elif plant in ("mjx", "mjx_grad"):
+    elif plant.startswith("mjx"):
         from twipjax.dynamics import mjx_plant
 
-        options = mjx_plant.DEFAULT_OPTIONS if plant == "mjx" else mjx_plant.GRADIENT_OPTIONS
+        options = mjx_plant.PLANT_OPTIONS[plant]
         initial = mjx_plant.rolling_state(robot, v=v0, ground=ground, surface=surface,
                                           options=options)
     else:

@@ -60,8 +60,9 @@ PLANTS = {
     "longitudinal": Plant(longitudinal.step_with_contact, longitudinal.kinematics),
     "full": Plant(full.step_with_contact, full.kinematics),
 }
-MJX_PLANTS = ("mjx", "mjx_grad")
-"""MuJoCo MJX backends (imported on first use): forward settings, and reverse-mode settings."""
+MJX_PLANTS = ("mjx", "mjx_grad", "mjx_static")
+"""MuJoCo MJX backends (imported on first use): forward settings; reverse-mode settings
+(``iterations = 1``); and forward settings with MuJoCo's friction set to μ_s instead of μ_k."""
 
 
 def get_plant(name: str) -> Plant:
@@ -71,7 +72,7 @@ def get_plant(name: str) -> Plant:
     if name in MJX_PLANTS:
         from twipjax.dynamics import mjx_plant
 
-        options = mjx_plant.DEFAULT_OPTIONS if name == "mjx" else mjx_plant.GRADIENT_OPTIONS
+        options = mjx_plant.PLANT_OPTIONS[name]
         return Plant(mjx_plant.options_step(options), mjx_plant.kinematics)
     raise ValueError(f"unknown plant {name!r}; expected one of {sorted(PLANTS) + list(MJX_PLANTS)}")
 

@@ -48,6 +48,9 @@ class MjxOptions(NamedTuple):
 
 DEFAULT_OPTIONS = MjxOptions()
 GRADIENT_OPTIONS = MjxOptions(iterations=1, ls_iterations=4)
+STATIC_FRICTION_OPTIONS = MjxOptions(friction_blend=1.0)
+PLANT_OPTIONS = {"mjx": DEFAULT_OPTIONS, "mjx_grad": GRADIENT_OPTIONS,
+                 "mjx_static": STATIC_FRICTION_OPTIONS}
 
 # geom and body indices of the generated model (see mjcf.mjcf_xml)
 FLOOR, PLATES, PLATFORM = 0, slice(1, 1 + MAX_PATCHES), 1 + MAX_PATCHES
@@ -186,7 +189,8 @@ def step_with_contact(data, wheel_torques, robot: RobotParams, surface: Surface,
     new = mjx.step(mx, data.replace(ctrl=tau))
     pitch0, _, _, vz0, pr0, _ = _world_rates(data)
     pitch1, yaw1, _, vz1, pr1, _ = _world_rates(new)
-    airborne = jnp.all(new.contact.dist > 1e-3)
+    contact = new._impl.contact if hasattr(new, "_impl") else new.contact
+    airborne = jnp.all(contact.dist > 1e-3)
     m_t = robot.m_body + 2.0 * robot.m_wheel
     pitch_acc = (pr1 - pr0) / dt
     normal = (m_t * (robot.g + (vz1 - vz0) / dt)
