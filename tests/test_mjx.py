@@ -171,4 +171,4 @@ def test_mjx_gradient_through_a_rollout_matches_finite_differences():
     h = 1e-4
     fd = (f(1.0 + h) - f(1.0 - h)) / (2 * h)
     assert math.isfinite(float(g)) and abs(float(g)) > 1e-6
-    assert float(g) == pytest.approx(float(fd), rel=2e-2), (float(g), float(fd))
+    assert float(g) == pytest.approx(float(fd), rel=1e-6), (float(g), float(fd))  # measured 3e-9

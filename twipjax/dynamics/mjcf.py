@@ -95,10 +95,19 @@ def mjcf_xml(params: RobotParams, surface: Surface, *, dt: float = 1e-3, frictio
   <option timestep="{dt:.9g}" integrator="Euler" cone="pyramidal" iterations="{iterations}" ls_iterations="{ls_iterations}" gravity="0 0 {-p['g']:.9g}">
     <flag eulerdamp="disable"/>
   </option>
-  <visual><global offwidth="640" offheight="480"/></visual>
+  <statistic extent="4" center="2 0 0.3"/>  <!-- parked terrain geoms would inflate the extent (and the camera's near plane) -->
+  <visual>
+    <global offwidth="640" offheight="480"/>
+    <headlight ambient="0.4 0.4 0.4" diffuse="0.6 0.6 0.6"/>
+  </visual>
+  <asset>
+    <texture name="sky" type="skybox" builtin="gradient" rgb1="0.6 0.75 0.9" rgb2="0.95 0.95 1" width="64" height="64"/>
+    <texture name="grid" type="2d" builtin="checker" rgb1="0.82 0.82 0.78" rgb2="0.72 0.72 0.68" width="64" height="64"/>
+    <material name="floor" texture="grid" texrepeat="10 10"/>
+  </asset>
   <worldbody>
     <light pos="0 0 5" dir="0 0 -1"/>
-    <geom name="floor" type="plane" size="0 0 0.1" friction="{float(floor_mu):.9g} 0 0" condim="3" rgba="0.8 0.8 0.75 1"/>
+    <geom name="floor" type="plane" size="0 0 0.1" friction="{float(floor_mu):.9g} 0 0" condim="3" material="floor"/>
 {plates}
     <geom name="platform" type="box" pos="{f(pf_pos)}" size="{f(pf_size)}" friction="{float(floor_mu):.9g} 0 0" condim="3" rgba="0.7 0.7 0.65 1"/>
     <body name="pendulum" pos="0 0 {p['r']:.9g}">
