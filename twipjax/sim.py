@@ -194,6 +194,43 @@ def simulate(
     return traj
 
 
+def simulate_reduce(
+    plant_name: str,
+    initial_state,
+    reference: Callable,
+    steps: int,
+    robot: RobotParams,
+    surface: Surface,
+    controller: ControllerParams,
+    reduce: Callable,
+    acc0,
+    sensors: SensorConfig = IDEAL_SENSORS,
+    key=None,
+    smoothing: ContactSmoothing = EXACT_CONTACT,
+    *,
+    substeps: int = 1,
+    fall_angle: float = FALL_ANGLE,
+):
+    """The closed loop for ``steps`` periods, folded into an accumulator (no trajectory kept).
+
+    ``reference(t) -> Reference`` gives the set-points at time ``t`` (s);
+    ``reduce(acc, row, k, was_stopped, diverged_now) -> acc`` folds each period's
+    :class:`Trajectory` row in. Memory does not grow with the horizon.
+    """
+    carry0, step = _closed_loop(plant_name, initial_state, robot, surface, controller, sensors, key,
+                                smoothing, substeps, fall_angle)
+    dt = controller.dt
+
+    def body(state, k):
+        carry, acc = state
+        was_stopped = carry[4]
+        carry, (row, bad) = step(carry, (k, reference(k * dt)))
+        return (carry, reduce(acc, row, k, was_stopped, bad)), None
+
+    (_, acc), _ = jax.lax.scan(body, (carry0, acc0), jnp.arange(steps))
+    return acc
+
+
 def simulate_summary(
     plant_name: str,
     initial_state,
@@ -209,37 +246,28 @@ def simulate_summary(
     substeps: int = 1,
     fall_angle: float = FALL_ANGLE,
 ) -> Summary:
-    """The closed loop for ``steps`` periods, reduced to a :class:`Summary` (no trajectory kept).
-
-    ``reference(t) -> Reference`` gives the set-points at time ``t`` (s), so memory does not grow
-    with the horizon.
-    """
-    carry0, step = _closed_loop(plant_name, initial_state, robot, surface, controller, sensors, key,
-                                smoothing, substeps, fall_angle)
-    dt = controller.dt
+    """The closed loop reduced to a :class:`Summary` (see :func:`simulate_reduce`)."""
     zero = jnp.zeros(())
-    acc0 = (zero, zero, zero, zero, jnp.zeros((), bool), zero, zero)
+    acc0 = (zero, zero, zero, zero, jnp.zeros((), bool), zero, zero, jnp.zeros((), bool))
 
-    def body(state, k):
-        carry, (max_pitch, max_slip, sq_err, alive_steps, diverged, fall_time, last_x) = state
-        was_stopped = carry[4]
-        carry, (row, bad) = step(carry, (k, reference(k * dt)))
+    def reduce(acc, row, k, was_stopped, bad):
+        max_pitch, max_slip, sq_err, alive_steps, diverged, fall_time, _, _ = acc
         alive = ~was_stopped  # this period's motion counts, including the fall itself
         max_pitch = jnp.where(alive, jnp.maximum(max_pitch, jnp.abs(row.pitch)), max_pitch)
         max_slip = jnp.where(alive, jnp.maximum(max_slip, jnp.max(jnp.abs(row.slip))), max_slip)
         sq_err = sq_err + jnp.where(alive, (row.v - row.v_ref) ** 2, 0.0)
-        alive_steps = alive_steps + alive
         fall_time = jnp.where(row.fallen & ~was_stopped, row.t, fall_time)
-        acc = (max_pitch, max_slip, sq_err, alive_steps, diverged | bad, fall_time, row.x)
-        return (carry, acc), None
+        return (max_pitch, max_slip, sq_err, alive_steps + alive, diverged | bad, fall_time, row.x,
+                row.fallen)
 
-    (carry, acc), _ = jax.lax.scan(body, (carry0, acc0), jnp.arange(steps))
-    max_pitch, max_slip, sq_err, alive_steps, diverged, fall_time, last_x = acc
-    fell = carry[4] & ~diverged
+    acc = simulate_reduce(plant_name, initial_state, reference, steps, robot, surface, controller,
+                          reduce, acc0, sensors, key, smoothing, substeps=substeps,
+                          fall_angle=fall_angle)
+    max_pitch, max_slip, sq_err, alive_steps, diverged, fall_time, last_x, stopped = acc
     return Summary(
-        fell=fell,
+        fell=stopped & ~diverged,
         diverged=diverged,
-        fall_time=jnp.where(carry[4], fall_time, steps * dt),
+        fall_time=jnp.where(stopped, fall_time, steps * controller.dt),
         max_abs_pitch=max_pitch,
         max_slip=max_slip,
         tracking_rms=jnp.sqrt(sq_err / jnp.maximum(alive_steps, 1.0)),

@@ -1,0 +1,365 @@
+"""Gradient tuning of the proposed controller's gains, η* and α, validated on the exact law.
+
+    python experiments/tune.py --out DIR [--steps K] [--batch B] [--robot robot.json]
+        [--init paper] [--seed S] [--resume] [--quick]
+
+Trains on the smooth relaxation (limiter temperature annealed 0.1 -> 0.01, smooth friction) over
+batches of Monte-Carlo surfaces with optax Adam and global-norm clipping, checkpointing atomically
+every few steps (``--resume`` continues bit for bit). A NaN loss or gradient skips the update and
+is logged. Then it freezes the tuned law into ``DIR/frozen_controller.json``, checks the pathwise
+gradient against finite differences of the exact law, measures the relaxation gap, evaluates the
+exact tuned controller against the paper's on held-out surfaces (a different seed) and on MJX,
+runs a CMA-ES baseline with the same simulation budget, and draws the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _common import git_commit, load_robot, provenance  # noqa: E402
+
+from twipjax.control.controller import paper_controller  # noqa: E402
+from twipjax.control.frozen import FrozenController, config_from_params  # noqa: E402
+from twipjax.jsonio import atomic_write_json, read_json  # noqa: E402
+from twipjax.optimize import monte_carlo as mc  # noqa: E402
+from twipjax.optimize import tuning as tu  # noqa: E402
+from twipjax.scenarios import stack  # noqa: E402
+
+CHECKPOINT_SCHEMA = "twipjax.tune_checkpoint"
+DT = 1e-3
+
+
+def parse(argv):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--steps", type=int, default=None, help="optimiser steps (default 150; quick 6)")
+    ap.add_argument("--batch", type=int, default=None, help="examples per step (default 32; quick 4)")
+    ap.add_argument("--robot", default=None)
+    ap.add_argument("--init", default="paper", choices=("paper",))
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--lr", type=float, default=0.05)
+    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--quick", action="store_true", help="a tiny run for tests")
+    ap.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    args.steps = args.steps or (6 if args.quick else 150)
+    args.batch = args.batch or (4 if args.quick else 32)
+    if args.steps <= 0 or args.batch <= 0:
+        ap.error("--steps and --batch must be positive")
+    return args
+
+
+def f32(tree):
+    return jax.tree.map(lambda x: jnp.asarray(x) if np.asarray(x).dtype.kind in "iub"
+                        else jnp.asarray(x, jnp.float32), tree)
+
+
+def schedules(k, total, horizon_steps, quick):
+    frac = k / max(total - 1, 1)
+    temperature = 0.1 * (0.1 ** frac)  # 0.1 -> 0.01
+    friction_t = 0.02 * (0.25 ** frac)  # 0.02 -> 0.005
+    ramp = min(1.0, frac / 0.6)
+    h0 = horizon_steps if quick else 2000
+    horizon = int(h0 + ramp * (horizon_steps - h0))
+    return temperature, friction_t, horizon
+
+
+def main(argv=None):
+    args = parse(argv)
+    jax.config.update("jax_enable_x64", False)
+    robot = load_robot(args.robot)
+    quick = args.quick
+    steps_sim = 1500 if quick else 6000  # compiled horizon, periods
+    dist = mc.Distributions()
+    base = f32(paper_controller("proposed", model=robot))
+    u0 = f32(tu.from_controller(paper_controller("proposed", model=robot)))
+    optimizer = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(args.lr))
+    config = {"steps": args.steps, "batch": args.batch, "seed": args.seed, "lr": args.lr,
+              "quick": quick, "horizon_periods": steps_sim, "robot": robot._asdict(),
+              "weights": tu.LossWeights()._asdict(), "init": args.init,
+              "distributions": dist._asdict()}
+    digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16]
+    args.out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = args.out / "checkpoint.json"
+
+    def loss_fn(u, indices, horizon, temperature, friction_t, seed):
+        return tu.batch_loss(u, indices, base, seed, dist, robot, steps_sim, horizon, temperature,
+                             friction_t)
+
+    value_and_grad = jax.jit(jax.value_and_grad(loss_fn))
+    exact_loss = jax.jit(lambda u, idx, seed: tu.batch_loss(u, idx, base, seed, dist, robot,
+                                                            steps_sim, steps_sim, 0.0, 0.0))
+
+    u, opt_state, start, history = u0, optimizer.init(u0), 0, []
+    if args.resume and ckpt_path.exists():
+        ck = read_json(ckpt_path)
+        if ck.get("schema") != CHECKPOINT_SCHEMA or ck.get("config_hash") != digest:
+            raise SystemExit(f"{ckpt_path}: not a checkpoint of this configuration")
+        u = tu.unflatten(jnp.asarray(ck["params"], jnp.float32))
+        leaves, treedef = jax.tree.flatten(opt_state)
+        opt_state = jax.tree.unflatten(treedef, [jnp.asarray(v, dtype=leaf.dtype).reshape(leaf.shape)
+                                                 for v, leaf in zip(ck["opt_state"], leaves)])
+        start, history = ck["step"], ck["history"]
+        print(f"resumed at step {start}")
+
+    def save_checkpoint(step):
+        atomic_write_json(ckpt_path, {
+            "schema": CHECKPOINT_SCHEMA, "version": 1, "config_hash": digest, "step": step,
+            "params": tu.flatten(u).tolist(),
+            "opt_state": [np.asarray(x).ravel().tolist() for x in jax.tree.leaves(opt_state)],
+            "history": history})
+
+    env_per_step = args.batch * steps_sim
+    t_train = time.time()
+    bar = tqdm(range(start, args.steps), initial=start, total=args.steps, desc="tune", unit="step")
+    for k in bar:
+        temperature, friction_t, horizon = schedules(k, args.steps, steps_sim, quick)
+        offset = 0 if quick else k * args.batch  # quick: one fixed batch (a deterministic descent)
+        idx = jnp.arange(offset, offset + args.batch)
+        loss, grads = value_and_grad(u, idx, horizon, temperature, friction_t, args.seed)
+        u, opt_state, skipped = tu.safe_update(optimizer, loss, grads, opt_state, u)
+        finite = not skipped
+        ctrl = tu.to_controller(u, base)
+        history.append({"step": k, "loss": float(loss) if finite else None, "skipped": not finite,
+                        "temperature": temperature, "horizon_s": horizon * DT,
+                        "env_steps": (k + 1) * env_per_step,
+                        "eta_threshold": float(ctrl.eta_threshold), "alpha": float(ctrl.alpha),
+                        "gains": np.asarray(ctrl.gains).tolist()})
+        if not finite:
+            tqdm.write(f"step {k}: non-finite loss or gradient; update skipped")
+        bar.set_postfix(loss=f"{float(loss):.4g}", eta=f"{float(ctrl.eta_threshold):.3f}",
+                        alpha=f"{float(ctrl.alpha):.3f}")
+        if (k + 1) % 5 == 0 or k + 1 == args.steps:
+            save_checkpoint(k + 1)
+        if args.stop_after is not None and k + 1 >= args.stop_after:
+            save_checkpoint(k + 1)
+            print(f"stopped after step {k + 1}; run again with --resume")
+            return
+    bar.close()
+    train_time = time.time() - t_train
+    tuned = tu.to_controller(u, base)._replace(temperature=0.0)
+    paper = base
+
+    # Freeze ---------------------------------------------------------------------------------
+    final_loss = next((h["loss"] for h in reversed(history) if h["loss"] is not None), None)
+    frozen = FrozenController(config_from_params(
+        jax.tree.map(np.asarray, tuned)._replace(mode=2, model=robot),
+        {"source": f"experiments/tune.py ({args.steps} steps, batch {args.batch})",
+         "loss": final_loss, "seed": args.seed, "git_commit": git_commit()}))
+    frozen.save(args.out / "frozen_controller.json")
+    FrozenController.load(args.out / "frozen_controller.json")
+
+    # Relaxation gap and gradient bias check (fixed batch) -------------------------------------
+    check_idx = jnp.arange(10_000, 10_000 + (2 if quick else 16))
+    t_end, f_end, _ = schedules(args.steps - 1, args.steps, steps_sim, quick)
+    smooth_at = float(jax.jit(loss_fn)(u, check_idx, steps_sim, t_end, f_end, args.seed))
+    exact_at = float(exact_loss(u, check_idx, args.seed))
+    bias = []
+    points = [("paper init", u0), ("tuned", u)]
+    h = 0.02
+    key = jax.random.PRNGKey(args.seed + 7)
+    for name, point in points:
+        g = value_and_grad(point, check_idx, steps_sim, t_end, f_end, args.seed)[1]
+        gv = tu.flatten(g)
+        dirs = [gv / (np.linalg.norm(gv) + 1e-30)]
+        key, sub = jax.random.split(key)
+        r = np.asarray(jax.random.normal(sub, gv.shape))
+        dirs.append(r / np.linalg.norm(r))
+        for j, d in enumerate(dirs):
+            pv = tu.flatten(point)
+            up = tu.unflatten(jnp.asarray(pv + h * d, jnp.float32))
+            dn = tu.unflatten(jnp.asarray(pv - h * d, jnp.float32))
+            fd = (float(exact_loss(up, check_idx, args.seed))
+                  - float(exact_loss(dn, check_idx, args.seed))) / (2 * h)
+            bias.append({"point": name, "direction": "gradient" if j == 0 else "random",
+                         "pathwise": float(gv @ d), "zeroth_order_exact": fd})
+
+    # Held-out Monte-Carlo with the exact controllers --------------------------------------------
+    n_eval = 64 if quick else 1000
+    ctrls = stack([jax.tree.map(np.asarray, paper), jax.tree.map(np.asarray, tuned)])
+    ctrls = f32(ctrls)
+    run = jax.jit(lambda idx: mc.run_chunk(idx, args.seed + 1000, dist, robot, ctrls,
+                                           duration=steps_sim * DT))
+    outcomes = {}
+    for a in range(0, n_eval, 512):
+        _, o = run(jnp.arange(a, min(a + 512, n_eval)))
+        for k2 in o._fields:
+            outcomes.setdefault(k2, []).append(np.asarray(getattr(o, k2)))
+    outcomes = {k2: np.concatenate(v) for k2, v in outcomes.items()}
+    held_out = mc.summarize(outcomes, ["paper", "tuned"])
+
+    # MJX check of the four paper scenarios -------------------------------------------------------
+    mjx_result = None
+    if not quick:
+        from twipjax.optimize import reproduce
+        from twipjax.optimize.outcomes import outcome
+        from twipjax.scenarios import SCENARIOS, paper_scenario
+
+        jax.config.update("jax_enable_x64", True)
+        r64 = robot
+        cases, data, cs = [], [], []
+        p_np = jax.tree.map(lambda x: np.asarray(x, dtype=np.float64)
+                            if np.asarray(x).dtype.kind == "f" else np.asarray(x), paper)
+        t_np = jax.tree.map(lambda x: np.asarray(x, dtype=np.float64)
+                            if np.asarray(x).dtype.kind == "f" else np.asarray(x), tuned)
+        for name in SCENARIOS:
+            d, _ = paper_scenario(name, r64, plant="mjx")
+            for label, c in (("paper", p_np), ("tuned", t_np)):
+                cases.append((name, label))
+                data.append(d)
+                cs.append(c._replace(model=r64))
+        o = jax.jit(lambda d, c: jax.vmap(outcome)(reproduce.simulate_grid(
+            r64, d, c, plant="mjx")))(stack(data), stack(cs))
+        mjx_result = [{"scenario": s, "controller": c, "fell": bool(o.fell[i]),
+                       "max_abs_pitch_deg": float(o.max_abs_pitch_deg[i])}
+                      for i, (s, c) in enumerate(cases)]
+        jax.config.update("jax_enable_x64", False)
+
+    # CMA-ES baseline with the same simulation budget ----------------------------------------------
+    import cma
+
+    budget = args.steps * env_per_step
+    es = cma.CMAEvolutionStrategy(tu.flatten(u0), 0.2, {"popsize": 6 if not quick else 4,
+                                                         "seed": args.seed + 1, "verbose": -9})
+    cma_history, used, gen = [], 0, 0
+    while used < budget:
+        xs = es.ask()
+        idx = jnp.arange(gen * args.batch, (gen + 1) * args.batch) if not quick else \
+            jnp.arange(args.batch)
+        fs = [float(exact_loss(tu.unflatten(jnp.asarray(x, jnp.float32)), idx, args.seed)) for x in xs]
+        fs = [f if math.isfinite(f) else 1e6 for f in fs]
+        es.tell(xs, fs)
+        used += len(xs) * env_per_step
+        gen += 1
+        cma_history.append({"env_steps": used, "best_loss": float(min(fs)),
+                            "mean_loss": float(np.mean(fs))})
+    cma_best = tu.unflatten(jnp.asarray(es.result.xbest, jnp.float32))
+    monitor = jnp.arange(20_000, 20_000 + (2 if quick else 16))
+    monitor_losses = {
+        "paper_init": float(exact_loss(u0, monitor, args.seed)),
+        "gradient_tuned": float(exact_loss(u, monitor, args.seed)),
+        "cma_es_best": float(exact_loss(cma_best, monitor, args.seed)),
+    }
+
+    summary = {
+        "schema": "twipjax.tune", "version": 1, "config": config, "config_hash": digest,
+        "training_wall_time_s": train_time, "history": history, "cma_es_history": cma_history,
+        "tuned": {"gains": np.asarray(tuned.gains).tolist(),
+                  "eta_threshold": float(tuned.eta_threshold), "alpha": float(tuned.alpha)},
+        "paper": {"gains": np.asarray(paper.gains).tolist(),
+                  "eta_threshold": float(paper.eta_threshold), "alpha": float(paper.alpha)},
+        "relaxation_gap": {"smooth_loss": smooth_at, "exact_loss": exact_at},
+        "gradient_bias_check": bias, "held_out": held_out, "mjx": mjx_result,
+        "monitor_exact_loss": monitor_losses, "provenance": provenance(),
+    }
+    atomic_write_json(args.out / "summary.json", summary)
+    plots(args.out, summary, exact_loss, u, quick, args.seed)
+    plot_scenarios(args.out, robot, f32(jax.tree.map(np.asarray, paper)),
+                   f32(jax.tree.map(np.asarray, tuned)), 4.0 if quick else 8.0)
+    hp, ht = held_out["paper"], held_out["tuned"]
+    print(f"held-out survival: paper {hp['survival_rate']:.3f} {hp['survival_wilson95']}, "
+          f"tuned {ht['survival_rate']:.3f} {ht['survival_wilson95']}")
+    print(f"exact loss on a monitor batch: {monitor_losses}")
+    print(f"wrote {args.out}/frozen_controller.json, summary.json and figures")
+
+
+def plots(out, summary, exact_loss, u, quick, seed):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    hist = summary["history"]
+    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
+    ax[0].plot([h["step"] for h in hist], [h["loss"] for h in hist], label="gradient (smooth loss)")
+    ax[0].set(xlabel="optimiser step", ylabel="batch loss", title="Loss history")
+    ax[1].plot([h["env_steps"] for h in hist], [h["loss"] for h in hist], label="gradient (smooth)")
+    ch = summary["cma_es_history"]
+    ax[1].plot([c["env_steps"] for c in ch], [c["best_loss"] for c in ch], label="CMA-ES best (exact)")
+    ax[1].set(xlabel="simulated env-steps", ylabel="batch loss", xscale="log",
+              title="Same simulation budget")
+    for a in ax:
+        a.grid(alpha=0.3)
+        a.legend()
+    fig.tight_layout()
+    fig.savefig(out / "loss_history.png", dpi=110)
+    plt.close(fig)
+
+    n = 3 if quick else 7
+    etas = np.geomspace(0.03, 0.5, n)
+    alphas = np.linspace(0.3, 0.99, n)
+    idx = jnp.arange(30_000, 30_000 + (2 if quick else 8))
+    grid = np.zeros((n, n))
+    for i, a in enumerate(alphas):
+        for j, e in enumerate(etas):
+            p = u._replace(log_eta=jnp.log(jnp.float32(e)),
+                           alpha_raw=jnp.asarray(np.log(np.expm1(-np.log(a))), jnp.float32))
+            grid[i, j] = float(exact_loss(p, idx, seed))
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    im = ax.pcolormesh(etas, alphas, grid, shading="nearest", cmap="viridis")
+    fig.colorbar(im, label="exact loss (tuned gains)")
+    ax.plot(summary["paper"]["eta_threshold"], min(summary["paper"]["alpha"], 0.99), "r*", ms=12,
+            label="paper (α = 1)")
+    ax.plot(summary["tuned"]["eta_threshold"], summary["tuned"]["alpha"], "w^", ms=10, label="tuned")
+    ax.set(xscale="log", xlabel="η*", ylabel="α", title="Exact-controller loss landscape")
+    ax.xaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%.2g"))
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+    ax.set_xticks([0.03, 0.05, 0.1, 0.2, 0.5])
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "landscape_eta_alpha.png", dpi=110)
+    plt.close(fig)
+
+
+def plot_scenarios(out, robot, paper, tuned, duration):
+    """The tuned controller in the paper's four scenarios (analytic full model), next to the paper's."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from twipjax import sim
+    from twipjax.scenarios import SCENARIOS, paper_scenario
+
+    fig, axes = plt.subplots(2, len(SCENARIOS), figsize=(4.2 * len(SCENARIOS), 6), squeeze=False)
+    for j, name in enumerate(SCENARIOS):
+        data, info = paper_scenario(name, robot, duration=duration)
+        data = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32)
+                            if jnp.asarray(x).dtype.kind == "f" else x, data)
+        for label, c in (("paper", paper), ("tuned", tuned)):
+            traj = jax.jit(lambda d, c: sim.simulate("full", d.initial_state, d.reference, robot,
+                                                     d.surface, c))(data, c)
+            t = np.asarray(traj.t)
+            axes[0, j].plot(t, np.degrees(np.asarray(traj.pitch)), label=label)
+            axes[1, j].plot(t, np.asarray(traj.v), label=label)
+        axes[1, j].plot(t, np.asarray(traj.v_ref), "k:", label="V_ref")
+        for x0, x1, _ in info.ice:
+            axes[0, j].set_title(f"{name} (ice {x0:g}-{x1:g} m)")
+        if not info.ice:
+            axes[0, j].set_title(name)
+        axes[0, j].set(ylabel="pitch (deg)")
+        axes[1, j].set(ylabel="V (m/s)", xlabel="time (s)")
+        for a in axes[:, j]:
+            a.grid(alpha=0.3)
+            a.legend(fontsize=8)
+    fig.suptitle("Proposed controller: paper parameters vs gradient-tuned (exact law, analytic model)")
+    fig.tight_layout()
+    fig.savefig(out / "scenarios_paper_vs_tuned.png", dpi=100)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,72 @@
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from twipjax.control.controller import paper_controller
+from twipjax.control.frozen import FrozenController
+from twipjax.optimize import tuning as tu
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_reparametrisation_holds_the_constraints(key):
+    base = paper_controller("proposed")
+    for k in jax.random.split(key, 20):
+        v = 5.0 * jax.random.normal(k, (6,))
+        c = tu.to_controller(tu.unflatten(v), base)
+        assert bool(jnp.all(c.gains < 0)) and float(c.eta_threshold) > 0
+        assert 0 < float(c.alpha) <= 1
+    back = tu.to_controller(tu.from_controller(base), base)
+    np.testing.assert_allclose(back.gains, base.gains, rtol=1e-12)
+    assert float(back.eta_threshold) == pytest.approx(0.1)
+    assert float(back.alpha) == pytest.approx(0.99)  # α = 1 enters as 0.99 (documented)
+
+
+def test_nan_gradient_skips_the_update():
+    opt = optax.adam(0.1)
+    u = tu.from_controller(paper_controller("proposed"))
+    state = opt.init(u)
+    bad = jax.tree.map(lambda x: jnp.full_like(x, jnp.nan), u)
+    u2, state2, skipped = tu.safe_update(opt, jnp.asarray(1.0), bad, state, u)
+    assert skipped and np.array_equal(tu.flatten(u2), tu.flatten(u))
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(state2)))
+    good = jax.tree.map(jnp.ones_like, u)
+    u3, _, skipped = tu.safe_update(opt, jnp.asarray(1.0), good, state, u)
+    assert not skipped and not np.array_equal(tu.flatten(u3), tu.flatten(u))
+    _, _, skipped = tu.safe_update(opt, jnp.asarray(jnp.inf), good, state, u)
+    assert skipped
+
+
+def _tune(out, *extra):
+    cmd = [sys.executable, str(ROOT / "experiments" / "tune.py"), "--quick", "--out", str(out), *extra]
+    return subprocess.run(cmd, capture_output=True, text=True, check=True)
+
+
+@pytest.mark.slow
+def test_quick_tuning_run_resumes_bit_for_bit(tmp_path):
+    a = tmp_path / "straight"
+    _tune(a)
+    summary = json.loads((a / "summary.json").read_text())
+    losses = [h["loss"] for h in summary["history"]]
+    assert losses[-1] < losses[0]  # quick mode: one fixed batch, the loss goes down
+    mon = summary["monitor_exact_loss"]
+    assert mon["gradient_tuned"] < mon["paper_init"]  # the exact law improved too
+    ctrl = FrozenController.load(a / "frozen_controller.json")
+    assert ctrl.config.mode == "proposed" and ctrl.config.provenance["seed"] == 0
+    assert ctrl.config.eta_threshold == pytest.approx(summary["tuned"]["eta_threshold"], rel=1e-6)
+    assert all(b["pathwise"] == b["pathwise"] for b in summary["gradient_bias_check"])
+    b = tmp_path / "interrupted"
+    first = _tune(b, "--stop-after", "3")
+    assert "run again with --resume" in first.stdout
+    _tune(b, "--resume")
+    ca = json.loads((a / "checkpoint.json").read_text())
+    cb = json.loads((b / "checkpoint.json").read_text())
+    assert ca["step"] == cb["step"] == 6
+    assert ca["params"] == cb["params"] and ca["opt_state"] == cb["opt_state"]
