@@ -1,0 +1,292 @@
+"""Benchmarks: closed-loop throughput, gradient cost and controller latency, in one process.
+
+    python experiments/benchmark.py --out DIR [--quick] [--tune-summary results/tune/summary.json]
+
+Everything is measured in this one process on this one machine, so the ratios hold on a noisy
+machine. Compile (first call) and steady state (the best of ``--repeats`` later calls) are
+reported separately. ``DIR/benchmark.json`` holds every figure, the ratios, what was measured
+(scenario, horizon, batch, dtype) and the machine. Flops and bytes per env-step come from XLA's
+cost analysis of the compiled closed loop.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _common import provenance  # noqa: E402
+
+from twipjax import sim  # noqa: E402
+from twipjax.control.c_export import c_header  # noqa: E402
+from twipjax.control.controller import Reference, paper_controller  # noqa: E402
+from twipjax.control.frozen import FrozenController  # noqa: E402
+from twipjax.dynamics import full, longitudinal  # noqa: E402
+from twipjax.dynamics.params import paper_robot  # noqa: E402
+from twipjax.dynamics.surface import ICE, Patch, make_surface  # noqa: E402
+from twipjax.jsonio import atomic_write_json, read_json  # noqa: E402
+from twipjax.optimize import monte_carlo as mc  # noqa: E402
+from twipjax.optimize import tuning as tu  # noqa: E402
+
+# Published peaks for the roofline line (dense fp32 without tensor cores, HBM bandwidth)
+GPU_PEAKS = {
+    "H100 80GB HBM3": (67e12, 3.35e12),  # SXM5
+    "H100 PCIe": (51e12, 2.0e12),
+    "H200": (67e12, 4.8e12),
+}
+
+
+def machine():
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    gpus = [d.device_kind for d in jax.devices() if d.platform == "gpu"]
+    return {"cpu": cpu, "cores": os.cpu_count(), "gpu": gpus[0] if gpus else None,
+            "jax_backend": jax.default_backend(), "devices": len(jax.devices())}
+
+
+def timed(fn, *args, repeats=3):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return first, best
+
+
+def cost(fn, *args):
+    try:
+        analysis = fn.lower(*args).compile().cost_analysis()
+        if isinstance(analysis, list):
+            analysis = analysis[0]
+        return float(analysis.get("flops", float("nan"))), float(analysis.get("bytes accessed",
+                                                                               float("nan")))
+    except Exception:  # cost analysis is best effort
+        return float("nan"), float("nan")
+
+
+def closed_loop(plant, batch, steps, ctrl, robot, surface):
+    """A jitted batched closed loop (proposed controller, sensors, plant) over ``steps`` periods."""
+    if plant == "longitudinal":
+        init = longitudinal.rolling_state(robot)
+    elif plant == "full":
+        init = full.rolling_state(robot)
+    else:
+        from twipjax.dynamics import mjx_plant
+
+        init = mjx_plant.rolling_state(robot, surface=surface)
+    mu = jnp.linspace(0.05, 0.3, batch, dtype=jnp.result_type(float))
+
+    def one(mu_k):
+        s = surface._replace(patch_mu_k=surface.patch_mu_k.at[0].set(mu_k),
+                             patch_mu_s=surface.patch_mu_s.at[0].set(2 * mu_k))
+        ref = lambda t: Reference(jnp.where(t < 0.3 * steps * 1e-3, 1.0, 2.0), 0.0 * t)  # noqa: E731
+        return sim.simulate_summary(plant, init, ref, steps, robot, s, ctrl).max_abs_pitch
+
+    return jax.jit(jax.vmap(one)), (mu,)
+
+
+def bench_closed_loop(plant, batches, steps, repeats):
+    robot = paper_robot()
+    ctrl = jax.tree.map(lambda x: jnp.asarray(x) if np.asarray(x).dtype.kind in "iub"
+                        else jnp.asarray(x, jnp.result_type(float)), paper_controller("proposed"))
+    surface = make_surface([Patch(0.5, 3.0, *ICE)])
+    rows = []
+    for b in batches:
+        fn, args = closed_loop(plant, b, steps, ctrl, robot, surface)
+        first, best = timed(fn, *args, repeats=repeats)
+        flops, nbytes = cost(fn, *args)
+        env_steps = b * steps
+        rows.append({"plant": plant, "batch": b, "steps": steps, "compile_and_first_s": first,
+                     "steady_s": best, "env_steps_per_s": env_steps / best,
+                     "flops_per_env_step": flops / env_steps, "bytes_per_env_step": nbytes / env_steps})
+        print(f"{plant:12s} batch {b:7d}: {env_steps / best:.3e} env-steps/s "
+              f"(compile+first {first:.1f} s)", flush=True)
+    return rows
+
+
+def bench_gradient(batch, steps, repeats):
+    robot = paper_robot()
+    ft = jnp.result_type(float)
+    base = jax.tree.map(lambda x: jnp.asarray(x) if np.asarray(x).dtype.kind in "iub"
+                        else jnp.asarray(x, ft), paper_controller("proposed"))
+    u = jax.tree.map(lambda x: jnp.asarray(x, ft), tu.from_controller(paper_controller("proposed")))
+    dist = mc.Distributions()
+    idx = jnp.arange(batch)
+
+    def loss(u):
+        return tu.batch_loss(u, idx, base, 0, dist, robot, steps, steps, 0.05, 0.01)
+
+    fwd = jax.jit(loss)
+    grad = jax.jit(jax.value_and_grad(loss))
+    f_first, f_best = timed(fwd, u, repeats=repeats)
+    g_first, g_best = timed(grad, u, repeats=repeats)
+    env = batch * steps
+    print(f"gradient: forward {env / f_best:.3e}, value_and_grad {env / g_best:.3e} env-steps/s "
+          f"(ratio {g_best / f_best:.2f})", flush=True)
+    return {"batch": batch, "steps": steps, "forward_env_steps_per_s": env / f_best,
+            "grad_env_steps_per_s": env / g_best, "forward_compile_s": f_first,
+            "grad_compile_s": g_first, "grad_over_forward_time": g_best / f_best}
+
+
+def bench_native(steps):
+    try:
+        import mujoco
+
+        from twipjax.dynamics import mjx_plant
+        from twipjax.dynamics.mujoco_native import NativeTwip
+    except Exception as e:
+        return {"skipped": f"mujoco unavailable: {e}"}
+    robot = paper_robot()
+    plant = NativeTwip(robot, make_surface([Patch(0.5, 3.0, *ICE)]))
+    plant.reset(sink=mjx_plant.base_model()[2])
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        mujoco.mj_step(plant.model, plant.data)
+    bare = steps / (time.perf_counter() - t0)
+    plant.reset(sink=mjx_plant.base_model()[2])
+    ctrl = FrozenController.paper("proposed")
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        s = plant.read()
+        tl, tr = ctrl.step(1.0, 0.0, s["wheel_angle_left"], s["wheel_angle_right"], s["pitch"],
+                           s["pitch_rate"], s["yaw_rate"], s["imu_ax"], s["imu_az"],
+                           s["torque_left"], s["torque_right"])
+        plant.step(tl, tr)
+    loop = steps / (time.perf_counter() - t0)
+    print(f"native MuJoCo: mj_step {bare:.3e} steps/s, with FrozenController {loop:.3e}", flush=True)
+    return {"mj_step_steps_per_s": bare, "with_frozen_controller_steps_per_s": loop,
+            "steps": steps}
+
+
+def bench_latency(n):
+    ctrl = FrozenController.paper("proposed")
+    t0 = time.perf_counter()
+    for k in range(n):
+        ctrl.step(1.0, 0.0, 1e-4 * (k % 1000), 1e-4 * (k % 1000), 0.01 * (k % 100) / 100, 0.0, 0.0,
+                  0.0, -9.81, 0.0, 0.0)
+        if ctrl.fault:
+            ctrl.reset()
+    python_us = (time.perf_counter() - t0) / n * 1e6
+    c_ns = None
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc:
+        with tempfile.TemporaryDirectory() as d:
+            Path(d, "twip_controller.h").write_text(c_header(ctrl.config))
+            Path(d, "b.c").write_text(r"""
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <time.h>
+#include "twip_controller.h"
+int main(void){ twip_state s; twip_inputs in = {0}; twip_outputs o; double acc = 0; long n = 5000000, k;
+ struct timespec a, b; twip_reset(&s, 0, 0); in.imu_az = -9.81; in.v_ref = 1.0;
+ clock_gettime(CLOCK_MONOTONIC, &a);
+ for (k = 0; k < n; k++) { in.pitch = 0.01 * (double)(k % 100) / 100.0;
+   in.wheel_angle[0] = in.wheel_angle[1] = 1e-4 * (double)(k % 1000);
+   twip_step(&s, &in, &o); acc += o.torque[0]; if (o.fault) twip_reset(&s, 0, 0); }
+ clock_gettime(CLOCK_MONOTONIC, &b);
+ printf("%.3f %g\n", ((b.tv_sec - a.tv_sec) * 1e9 + (b.tv_nsec - a.tv_nsec)) / n, acc); return 0; }
+""")
+            subprocess.run([cc, "-std=c99", "-O2", str(Path(d, "b.c")), "-lm", "-o",
+                            str(Path(d, "b"))], check=True)
+            out = subprocess.run([str(Path(d, "b"))], capture_output=True, text=True, check=True)
+            c_ns = float(out.stdout.split()[0])
+    print(f"FrozenController.step {python_us:.2f} us; C twip_step {c_ns} ns", flush=True)
+    return {"python_us_per_step": python_us, "c_ns_per_step": c_ns, "c_compiler": cc}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--quick", action="store_true", help="under a minute on the CPU")
+    ap.add_argument("--x64", action="store_true")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--skip-mjx", action="store_true")
+    ap.add_argument("--max-batch", type=int, default=None)
+    ap.add_argument("--tune-summary", default=None, help="summary.json of experiments/tune.py")
+    args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", bool(args.x64))
+    gpu = jax.default_backend() == "gpu"
+    steps = 200 if args.quick else 1000
+    if args.quick:
+        lon_batches, full_batches, mjx_batches = [1, 256], [16], [4]
+    elif gpu:
+        lon_batches = [1, 1024, 16384, 131072, 1048576, 4194304]
+        full_batches, mjx_batches = [1, 1024, 16384, 131072], [1, 1024, 8192, 32768]
+    else:
+        lon_batches, full_batches, mjx_batches = [1, 64, 1024, 8192, 65536], [1, 64, 1024], [1, 64]
+    if args.max_batch:
+        lon_batches = [b for b in lon_batches if b <= args.max_batch]
+    mjx_steps = 100 if args.quick else 200
+    results = {"schema": "twipjax.benchmark", "version": 1, "machine": machine(),
+               "dtype": "float64" if args.x64 else "float32", "quick": args.quick,
+               "scenario": "proposed controller, ideal sensors, 1 kHz; ice patch 0.5-3 m with "
+                           "mu_k from 0.05 to 0.3 across the batch; V_ref 1 -> 2 m/s at 30 % of "
+                           "the horizon", "provenance": provenance()}
+    results["analytic_longitudinal"] = bench_closed_loop("longitudinal", lon_batches, steps, args.repeats)
+    results["analytic_full"] = bench_closed_loop("full", full_batches, steps, args.repeats)
+    if not args.skip_mjx:
+        try:
+            results["mjx"] = bench_closed_loop("mjx", mjx_batches, mjx_steps, args.repeats)
+        except Exception as e:  # MJX missing on this machine
+            results["mjx"] = {"skipped": f"{type(e).__name__}: {e}"}
+    results["gradient"] = bench_gradient(8 if args.quick else 32, steps, args.repeats)
+    results["native_mujoco"] = bench_native(2000 if args.quick else 20000)
+    results["frozen_latency"] = bench_latency(20000 if args.quick else 200000)
+    if args.tune_summary:
+        t = read_json(args.tune_summary)
+        results["tuning"] = {
+            "gradient_env_steps": t["history"][-1]["env_steps"],
+            "gradient_wall_s": t["training_wall_time_s"],
+            "cma_es_env_steps": t["cma_es_history"][-1]["env_steps"],
+            "monitor_exact_loss": t["monitor_exact_loss"],
+        }
+    best = lambda rows: max(r["env_steps_per_s"] for r in rows) if isinstance(rows, list) else None  # noqa: E731
+    lon, fl = best(results["analytic_longitudinal"]), best(results["analytic_full"])
+    mj = best(results.get("mjx")) if not args.skip_mjx else None
+    native = results["native_mujoco"].get("mj_step_steps_per_s")
+    lat = results["frozen_latency"]
+    results["ratios"] = {
+        "analytic_longitudinal_over_mjx": (lon / mj) if mj else None,
+        "analytic_full_over_mjx": (fl / mj) if mj else None,
+        "analytic_longitudinal_over_native_mujoco": (lon / native) if native else None,
+        "grad_over_forward_time_per_env_step": results["gradient"]["grad_over_forward_time"],
+        "python_over_c_latency": (lat["python_us_per_step"] * 1e3 / lat["c_ns_per_step"])
+        if lat["c_ns_per_step"] else None,
+    }
+    peaks = GPU_PEAKS.get(results["machine"]["gpu"] or "", None)
+    if peaks:
+        roof = []
+        for r in results["analytic_longitudinal"] + results["analytic_full"]:
+            roof.append({"plant": r["plant"], "batch": r["batch"],
+                         "fraction_of_fp32_peak": r["env_steps_per_s"] * r["flops_per_env_step"] / peaks[0],
+                         "fraction_of_bandwidth": r["env_steps_per_s"] * r["bytes_per_env_step"] / peaks[1]})
+        results["roofline"] = {"fp32_peak_flops": peaks[0], "bandwidth_bytes_per_s": peaks[1],
+                               "rows": roof}
+    args.out.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(args.out / "benchmark.json", results)
+    print(f"ratios: {results['ratios']}")
+    print(f"wrote {args.out}/benchmark.json")
+
+
+if __name__ == "__main__":
+    main()

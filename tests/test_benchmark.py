@@ -1,0 +1,29 @@
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.slow
+def test_quick_benchmark_writes_its_schema(tmp_path):
+    # MJX is benchmarked by the full run; its correctness is covered by tests/test_mjx.py
+    subprocess.run([sys.executable, str(ROOT / "experiments" / "benchmark.py"), "--quick",
+                    "--skip-mjx", "--repeats", "1", "--out", str(tmp_path)], check=True,
+                   capture_output=True, text=True)
+    doc = json.loads((tmp_path / "benchmark.json").read_text())
+    assert doc["schema"] == "twipjax.benchmark" and doc["version"] == 1
+    assert {"cpu", "cores", "gpu", "jax_backend"} <= set(doc["machine"])
+    for key in ("analytic_longitudinal", "analytic_full"):
+        for row in doc[key]:
+            assert {"plant", "batch", "steps", "env_steps_per_s", "compile_and_first_s",
+                    "flops_per_env_step"} <= set(row)
+            assert row["env_steps_per_s"] > 0
+    assert doc["gradient"]["grad_env_steps_per_s"] > 0
+    assert doc["frozen_latency"]["python_us_per_step"] > 0
+    assert doc["dtype"] == "float32" and "scenario" in doc
+    assert set(doc["ratios"]) >= {"analytic_longitudinal_over_native_mujoco",
+                                  "grad_over_forward_time_per_env_step"}
