@@ -116,9 +116,10 @@ def bench_closed_loop(plant, batches, steps, repeats):
         first, best = timed(fn, *args, repeats=repeats)
         flops, nbytes = cost(fn, *args)
         env_steps = b * steps
+        # XLA's cost analysis counts a scan body once: per env-step = total / batch
         rows.append({"plant": plant, "batch": b, "steps": steps, "compile_and_first_s": first,
                      "steady_s": best, "env_steps_per_s": env_steps / best,
-                     "flops_per_env_step": flops / env_steps, "bytes_per_env_step": nbytes / env_steps})
+                     "flops_per_env_step": flops / b, "bytes_per_env_step": nbytes / b})
         print(f"{plant:12s} batch {b:7d}: {env_steps / best:.3e} env-steps/s "
               f"(compile+first {first:.1f} s)", flush=True)
     return rows

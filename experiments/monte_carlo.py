@@ -51,9 +51,11 @@ def parse_args(argv):
     ap.add_argument("--controller-params", default=None,
                     help="frozen_controller.json: replaces the paper's parameters (its mode is kept "
                          "only if it is among --controllers)")
-    ap.add_argument("--backend", default="analytic", choices=("analytic",))
-    ap.add_argument("--plant", default=None, choices=mc.PLANTS,
-                    help="default: longitudinal, or full when ice may lie under one wheel")
+    ap.add_argument("--backend", default="analytic", choices=("analytic", "mjx"),
+                    help="analytic twipjax models, or MuJoCo MJX (slow on CPU)")
+    ap.add_argument("--plant", default=None, choices=("longitudinal", "full"),
+                    help="analytic plant; default: longitudinal, or full when ice may lie under "
+                         "one wheel")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--chunk-size", type=int, default=4096)
     ap.add_argument("--duration", type=float, default=8.0)
@@ -91,6 +93,8 @@ def resolve(args):
             raise ValueError(f"--controllers: unknown controller {n!r}; expected {sorted(MODES)}")
     plant = args.plant or ("full" if (dist.one_wheel_prob > 0 or args.scenario == "solo_wheel")
                            else "longitudinal")
+    if args.backend == "mjx":
+        plant = "mjx"
     if plant == "longitudinal" and (dist.one_wheel_prob > 0 or args.scenario == "solo_wheel"):
         raise ValueError("ice under one wheel needs --plant full")
     robot = load_robot(args.robot)

@@ -148,8 +148,12 @@ def test_friction_varies_per_environment_without_recompiling():
     run = jax.jit(jax.vmap(rollout))
     slip = np.asarray(run(stack([surface(m) for m in (0.05, 0.2, 0.8)])))
     assert slip[0] < slip[1] - 0.1 and abs(slip[2]) < 0.02, slip  # less friction, more spin
-    run(stack([surface(m) for m in (0.1, 0.3, 0.5)]))
-    assert run._cache_size() == 1  # a new friction layout reused the compiled function
+    # a new friction set and a new patch layout (the ice moved away: the wheels grip) reuse it
+    moved = [surface(m)._replace(patch_x_start=jnp.full(4, 3.0), patch_x_end=jnp.full(4, 4.0))
+             for m in (0.05, 0.3, 0.5)]
+    slip_moved = np.asarray(run(stack(moved)))
+    assert run._cache_size() == 1
+    assert abs(slip_moved[0]) < 0.02  # same μ as before, but the ice is no longer under the robot
 
 
 def test_mjx_gradient_through_a_rollout_matches_finite_differences():

@@ -127,6 +127,7 @@ def _closed_loop(plant_name, initial_state, robot, surface, controller, sensors,
     if key is None:
         key = jax.random.PRNGKey(0)
 
+    noiseless = sensors is IDEAL_SENSORS
     zeros2 = jnp.zeros(2)
     kin0 = plant.kinematics(initial_state, initial_state, zeros2, jnp.ones(()), robot, dt)
     meas0 = ideal_measurement(kin0, robot)
@@ -153,7 +154,10 @@ def _closed_loop(plant_name, initial_state, robot, surface, controller, sensors,
         hold = stopped | ~finite
         new = jax.tree.map(lambda a, b: jnp.where(hold, a, b), state, new)
         kin = plant.kinematics(state, new, torques, normal, robot, dt)
-        meas_new = measure(kin, robot, sensors, jax.random.fold_in(key, k))
+        if noiseless:  # a static choice: perfect sensors draw no random numbers
+            meas_new = ideal_measurement(kin, robot)
+        else:
+            meas_new = measure(kin, robot, sensors, jax.random.fold_in(key, k))
         stopped = stopped | ~finite | (jnp.abs(kin.pitch) > fall_angle)
         row = Trajectory(
             t=(k + 1) * dt, x=kin.x, y=kin.y, yaw=kin.yaw, v=kin.v, pitch=kin.pitch,

@@ -49,7 +49,7 @@ from twipjax.dynamics.params import RobotParams
 from twipjax.dynamics.sensors import SensorConfig, realistic_sensors
 from twipjax.dynamics.surface import FLOOR, Patch, make_surface
 
-PLANTS = ("longitudinal", "full")
+PLANTS = ("longitudinal", "full", "mjx")
 SCENARIOS = ("random", "acceleration", "deceleration", "solo_wheel")
 
 
@@ -242,8 +242,13 @@ def run_sample(index, seed: int, dist: Distributions, nominal: RobotParams, cont
     sensors = _sensors(p, k_sensors)
     if plant == "longitudinal":
         init = longitudinal.rolling_state(robot, pitch=p.initial_pitch, v=p.v_initial)
-    else:
+    elif plant == "full":
         init = full.rolling_state(robot, pitch=p.initial_pitch, v=p.v_initial)
+    else:
+        from twipjax.dynamics import mjx_plant
+
+        init = mjx_plant.rolling_state(robot, pitch=p.initial_pitch, v=p.v_initial,
+                                       surface=surface)
 
     def reference(t):
         return Reference(jnp.where(t < p.t_step, p.v_start, p.v_end), jnp.zeros_like(t))
