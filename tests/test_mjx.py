@@ -149,8 +149,9 @@ def test_friction_varies_per_environment_without_recompiling():
     slip = np.asarray(run(stack([surface(m) for m in (0.05, 0.2, 0.8)])))
     assert slip[0] < slip[1] - 0.1 and abs(slip[2]) < 0.02, slip  # less friction, more spin
     # a new friction set and a new patch layout (the ice moved away: the wheels grip) reuse it
-    moved = [surface(m)._replace(patch_x_start=jnp.full(4, 3.0), patch_x_end=jnp.full(4, 4.0))
-             for m in (0.05, 0.3, 0.5)]
+    like = base.patch_x_start  # same dtype, not weakly typed: a weak type would recompile
+    moved = [surface(m)._replace(patch_x_start=jnp.full_like(like, 3.0),
+                                 patch_x_end=jnp.full_like(like, 4.0)) for m in (0.05, 0.3, 0.5)]
     slip_moved = np.asarray(run(stack(moved)))
     assert run._cache_size() == 1
     assert abs(slip_moved[0]) < 0.02  # same μ as before, but the ice is no longer under the robot
