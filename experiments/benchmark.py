@@ -39,12 +39,13 @@ from twipjax.jsonio import atomic_write_json, read_json  # noqa: E402
 from twipjax.optimize import monte_carlo as mc  # noqa: E402
 from twipjax.optimize import tuning as tu  # noqa: E402
 
-# Published peaks for the roofline line (dense fp32 without tensor cores, HBM bandwidth)
-GPU_PEAKS = {
-    "H100 80GB HBM3": (67e12, 3.35e12),  # SXM5
-    "H100 PCIe": (51e12, 2.0e12),
-    "H200": (67e12, 4.8e12),
-}
+# Published peaks for the roofline line (dense fp32 without tensor cores, HBM bandwidth),
+# matched against jax's device_kind by substring, most specific first
+GPU_PEAKS = (
+    ("H100 80GB HBM3", (67e12, 3.35e12)),  # H100 SXM5
+    ("H100 PCIe", (51e12, 2.0e12)),
+    ("H200", (67e12, 4.8e12)),
+)
 
 
 def machine():
@@ -84,7 +85,7 @@ def cost(fn, *args):
         return float("nan"), float("nan")
 
 
-def closed_loop(plant, batch, steps, ctrl, robot, surface):
+def closed_loop(plant, batch, steps, ctrl, robot, surface, unroll=1):
     """A jitted batched closed loop (proposed controller, sensors, plant) over ``steps`` periods."""
     if plant == "longitudinal":
         init = longitudinal.rolling_state(robot)
@@ -100,27 +101,29 @@ def closed_loop(plant, batch, steps, ctrl, robot, surface):
         s = surface._replace(patch_mu_k=surface.patch_mu_k.at[0].set(mu_k),
                              patch_mu_s=surface.patch_mu_s.at[0].set(2 * mu_k))
         ref = lambda t: Reference(jnp.where(t < 0.3 * steps * 1e-3, 1.0, 2.0), 0.0 * t)  # noqa: E731
-        return sim.simulate_summary(plant, init, ref, steps, robot, s, ctrl).max_abs_pitch
+        return sim.simulate_summary(plant, init, ref, steps, robot, s, ctrl,
+                                    unroll=unroll).max_abs_pitch
 
     return jax.jit(jax.vmap(one)), (mu,)
 
 
-def bench_closed_loop(plant, batches, steps, repeats):
+def bench_closed_loop(plant, batches, steps, repeats, unroll=1):
     robot = paper_robot()
     ctrl = jax.tree.map(lambda x: jnp.asarray(x) if np.asarray(x).dtype.kind in "iub"
                         else jnp.asarray(x, jnp.result_type(float)), paper_controller("proposed"))
     surface = make_surface([Patch(0.5, 3.0, *ICE)])
     rows = []
     for b in batches:
-        fn, args = closed_loop(plant, b, steps, ctrl, robot, surface)
+        fn, args = closed_loop(plant, b, steps, ctrl, robot, surface, unroll)
         first, best = timed(fn, *args, repeats=repeats)
         flops, nbytes = cost(fn, *args)
         env_steps = b * steps
         # XLA's cost analysis counts a scan body once: per env-step = total / batch
-        rows.append({"plant": plant, "batch": b, "steps": steps, "compile_and_first_s": first,
+        rows.append({"plant": plant, "batch": b, "steps": steps, "unroll": unroll,
+                     "compile_and_first_s": first,
                      "steady_s": best, "env_steps_per_s": env_steps / best,
                      "flops_per_env_step": flops / b, "bytes_per_env_step": nbytes / b})
-        print(f"{plant:12s} batch {b:7d}: {env_steps / best:.3e} env-steps/s "
+        print(f"{plant:12s} batch {b:7d} unroll {unroll}: {env_steps / best:.3e} env-steps/s "
               f"(compile+first {first:.1f} s)", flush=True)
     return rows
 
@@ -224,6 +227,7 @@ def main(argv=None):
     ap.add_argument("--skip-mjx", action="store_true")
     ap.add_argument("--max-batch", type=int, default=None)
     ap.add_argument("--tune-summary", default=None, help="summary.json of experiments/tune.py")
+    ap.add_argument("--unroll", type=int, default=1, help="periods fused per scan iteration")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", bool(args.x64))
     gpu = jax.default_backend() == "gpu"
@@ -243,8 +247,10 @@ def main(argv=None):
                "scenario": "proposed controller, ideal sensors, 1 kHz; ice patch 0.5-3 m with "
                            "mu_k from 0.05 to 0.3 across the batch; V_ref 1 -> 2 m/s at 30 % of "
                            "the horizon", "provenance": provenance()}
-    results["analytic_longitudinal"] = bench_closed_loop("longitudinal", lon_batches, steps, args.repeats)
-    results["analytic_full"] = bench_closed_loop("full", full_batches, steps, args.repeats)
+    results["analytic_longitudinal"] = bench_closed_loop("longitudinal", lon_batches, steps,
+                                                         args.repeats, args.unroll)
+    results["analytic_full"] = bench_closed_loop("full", full_batches, steps, args.repeats,
+                                                 args.unroll)
     if not args.skip_mjx:
         try:
             results["mjx"] = bench_closed_loop("mjx", mjx_batches, mjx_steps, args.repeats)
@@ -274,7 +280,7 @@ def main(argv=None):
         "python_over_c_latency": (lat["python_us_per_step"] * 1e3 / lat["c_ns_per_step"])
         if lat["c_ns_per_step"] else None,
     }
-    peaks = GPU_PEAKS.get(results["machine"]["gpu"] or "", None)
+    peaks = next((p for name, p in GPU_PEAKS if name in (results["machine"]["gpu"] or "")), None)
     if peaks:
         roof = []
         for r in results["analytic_longitudinal"] + results["analytic_full"]:

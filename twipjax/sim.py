@@ -214,12 +214,15 @@ def simulate_reduce(
     *,
     substeps: int = 1,
     fall_angle: float = FALL_ANGLE,
+    unroll: int = 1,
 ):
     """The closed loop for ``steps`` periods, folded into an accumulator (no trajectory kept).
 
     ``reference(t) -> Reference`` gives the set-points at time ``t`` (s);
     ``reduce(acc, row, k, was_stopped, diverged_now) -> acc`` folds each period's
-    :class:`Trajectory` row in. Memory does not grow with the horizon.
+    :class:`Trajectory` row in. Memory does not grow with the horizon. ``unroll`` (static) fuses
+    that many periods per loop iteration, which keeps a large batch's state on chip between
+    periods on a GPU.
     """
     carry0, step = _closed_loop(plant_name, initial_state, robot, surface, controller, sensors, key,
                                 smoothing, substeps, fall_angle)
@@ -231,7 +234,7 @@ def simulate_reduce(
         carry, (row, bad) = step(carry, (k, reference(k * dt)))
         return (carry, reduce(acc, row, k, was_stopped, bad)), None
 
-    (_, acc), _ = jax.lax.scan(body, (carry0, acc0), jnp.arange(steps))
+    (_, acc), _ = jax.lax.scan(body, (carry0, acc0), jnp.arange(steps), unroll=unroll)
     return acc
 
 
@@ -249,6 +252,7 @@ def simulate_summary(
     *,
     substeps: int = 1,
     fall_angle: float = FALL_ANGLE,
+    unroll: int = 1,
 ) -> Summary:
     """The closed loop reduced to a :class:`Summary` (see :func:`simulate_reduce`)."""
     zero = jnp.zeros(())
@@ -266,7 +270,7 @@ def simulate_summary(
 
     acc = simulate_reduce(plant_name, initial_state, reference, steps, robot, surface, controller,
                           reduce, acc0, sensors, key, smoothing, substeps=substeps,
-                          fall_angle=fall_angle)
+                          fall_angle=fall_angle, unroll=unroll)
     max_pitch, max_slip, sq_err, alive_steps, diverged, fall_time, last_x, stopped = acc
     return Summary(
         fell=stopped & ~diverged,
