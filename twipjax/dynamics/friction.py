@@ -13,8 +13,10 @@ of the step (the sticking impulse) and the normal impulse ``p_n``:
   ``T`` is dimensionless (a friction-coefficient-like width) and ``scale`` is an impulse, N·s
   (the models use the robot's weight times ``dt``).
 
-The impulse is a vector along the tangential directions of one contact: shape ``(1,)`` for the
-longitudinal model, ``(2,)`` (longitudinal, lateral) for the full model (an isotropic disc cone).
+The impulse is a vector along the tangential directions of one contact, shape ``(k,)``; with
+``k = 2`` the law is an isotropic disc cone. Both plant models call it with ``k = 1``: the
+longitudinal model for its lumped wheel, the full model once per friction row (each wheel's
+longitudinal slip and the axle's lateral slip).
 """
 
 from __future__ import annotations

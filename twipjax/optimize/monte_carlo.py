@@ -186,7 +186,7 @@ def sample_params(key, dist: Distributions, scenario: str = "random") -> SampleP
     )
 
 
-def _sensors(p: SampleParams, key) -> SensorConfig:
+def sample_sensors(p: SampleParams, key) -> SensorConfig:
     base = realistic_sensors()
     signs = jnp.where(jax.random.uniform(key, (4,)) < 0.5, -1.0, 1.0)
     return base._replace(
@@ -201,7 +201,7 @@ def _sensors(p: SampleParams, key) -> SensorConfig:
     )
 
 
-def _robot(p: SampleParams, nominal: RobotParams) -> RobotParams:
+def perturbed_robot(p: SampleParams, nominal: RobotParams) -> RobotParams:
     return nominal._replace(
         m_body=nominal.m_body * p.mass_scale, m_wheel=nominal.m_wheel * p.mass_scale,
         I_pitch=nominal.I_pitch * p.inertia_scale, I_roll=nominal.I_roll * p.inertia_scale,
@@ -213,7 +213,7 @@ def _robot(p: SampleParams, nominal: RobotParams) -> RobotParams:
 _TEMPLATE = make_surface([Patch(1.0, 2.0, 0.2, 0.1)], floor=FLOOR)
 
 
-def _surface(p: SampleParams):
+def sample_surface(p: SampleParams):
     big = 1.0e6
     y_min = jnp.where(p.lane == 1, 0.0, -big)
     y_max = jnp.where(p.lane == 2, 0.0, big)
@@ -237,9 +237,9 @@ def run_sample(index, seed: int, dist: Distributions, nominal: RobotParams, cont
     key = jax.random.fold_in(jax.random.PRNGKey(seed), index)
     k_params, k_sensors, k_noise = jax.random.split(key, 3)
     p = sample_params(k_params, dist, scenario)
-    robot = _robot(p, nominal)
-    surface = _surface(p)
-    sensors = _sensors(p, k_sensors)
+    robot = perturbed_robot(p, nominal)
+    surface = sample_surface(p)
+    sensors = sample_sensors(p, k_sensors)
     if plant == "longitudinal":
         init = longitudinal.rolling_state(robot, pitch=p.initial_pitch, v=p.v_initial)
     elif plant == "full":

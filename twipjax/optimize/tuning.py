@@ -83,7 +83,7 @@ def example_loss(index, u: Unconstrained, base: ControllerParams, seed, dist: mc
     key = jax.random.fold_in(jax.random.PRNGKey(seed), index)
     k_params, k_sensors, k_noise = jax.random.split(key, 3)
     p = mc.sample_params(k_params, dist, scenario)
-    robot = mc._robot(p, nominal)
+    robot = mc.perturbed_robot(p, nominal)
     ctrl = to_controller(u, base)._replace(temperature=temperature)
     init = longitudinal.rolling_state(robot, pitch=p.initial_pitch, v=p.v_initial)
 
@@ -104,8 +104,8 @@ def example_loss(index, u: Unconstrained, base: ControllerParams, seed, dist: mc
         return acc + on * term
 
     total = sim.simulate_reduce(
-        "longitudinal", init, reference, steps, robot, mc._surface(p), ctrl, reduce,
-        jnp.zeros(()), mc._sensors(p, k_sensors), k_noise,
+        "longitudinal", init, reference, steps, robot, mc.sample_surface(p), ctrl, reduce,
+        jnp.zeros(()), mc.sample_sensors(p, k_sensors), k_noise,
         ContactSmoothing(friction=friction_temperature))
     return total / jnp.maximum(jnp.minimum(horizon, steps), 1)
 
