@@ -9,16 +9,10 @@ import pytest
 from twipjax.dynamics.params import paper_robot
 from twipjax.optimize import reproduce
 from twipjax.optimize.outcomes import outcome
-from twipjax.scenarios import paper_scenario
+from twipjax.scenarios import paper_scenario, stack
 
 P = paper_robot()
 ICE_SCENARIOS = ("acceleration", "deceleration", "solo_wheel")
-
-
-def outcomes_for(robot, ice_scale=1.0, scenarios=("acceleration", "deceleration", "step_down",
-                                                  "solo_wheel")):
-    cases, data, ctrl = reproduce.grid(robot, scenarios, ice_scale=ice_scale)
-    return cases, data, ctrl
 
 
 @pytest.fixture(scope="module")
@@ -73,10 +67,9 @@ def test_outcomes_hold_for_plus_minus_20_percent():
     robots = []
     for i2, jw, ice in corners:
         robot = P._replace(I_pitch=P.I_pitch * i2, J_wheel=P.J_wheel * jw)
-        cases, data, ctrl = outcomes_for(robot, ice_scale=ice, scenarios=ICE_SCENARIOS)
+        cases, data, ctrl = reproduce.grid(robot, ICE_SCENARIOS, ice_scale=ice)
         grids.append((data, ctrl))
         robots.append(robot)
-    stack = lambda xs: jax.tree.map(lambda *a: np.stack(a), *xs)  # noqa: E731
     data = stack([g[0] for g in grids])
     ctrl = stack([g[1] for g in grids])
     robots = stack(robots)
