@@ -9,6 +9,7 @@ from twipjax.control.controller import (
     Reference,
     controller_step,
     init_state,
+    limiter_gate,
     paper_controller,
     switching_limiter,
     validate_controller,
@@ -96,6 +97,13 @@ def test_alpha_to_zero_removes_the_limit():
     assert float(jnp.max(jnp.abs(traj.torque[2] - traj.torque[0]))) > 1.0
 
 
+def plain_limiter(u_pitch, u_vel, eta, tau_max, params):
+    """The plain switch on recorded signals: its gate needs no memory."""
+    switch = limiter_gate(jnp.max(eta), params.eta_threshold, 0.0, params.switching,
+                          params.temperature)
+    return switching_limiter(u_pitch, u_vel, switch, tau_max, params)
+
+
 def _recorded(ice_runs):
     proposed = jax.tree.map(lambda x: x[2], ice_runs)
     i = proposed.info
@@ -105,7 +113,7 @@ def _recorded(ice_runs):
 def test_relaxation_converges_to_exact_law(ice_runs):
     u_p, u_v, eta, tau_max = _recorded(ice_runs)
     c = paper_controller("proposed")
-    limiter = jax.jit(jax.vmap(lambda a, b, e, m, c: switching_limiter(a, b, e, m, c)[0],
+    limiter = jax.jit(jax.vmap(lambda a, b, e, m, c: plain_limiter(a, b, e, m, c)[0],
                                (0, 0, 0, 0, None)))
     exact = limiter(u_p, u_v, eta, tau_max, c)
     errors = [float(jnp.mean(jnp.abs(limiter(u_p, u_v, eta, tau_max, c._replace(temperature=t))
@@ -123,7 +131,7 @@ def test_limiter_gradients(ice_runs):
         params = c._replace(eta_threshold=eta_star, alpha=alpha, temperature=temperature)
         # τ̂_max depends on α through eq. (12): recompute it from α = 1 (it is ∝ 1/α in its k term)
         def one(a, b, e, m):
-            return switching_limiter(a, b, e, m, params)[0]
+            return plain_limiter(a, b, e, m, params)[0]
 
         return jnp.sum(jax.vmap(one)(*signals))
 

@@ -101,7 +101,7 @@ def test_save_load_round_trip(tmp_path):
         paper_controller("mtte"), {"source": "test", "seed": 3, "loss": 0.25}).to_dict())
     path = ctrl.save(tmp_path / "frozen_controller.json")
     doc = json.loads(path.read_text())
-    assert doc["schema"] == "twipjax.frozen_controller" and doc["version"] == 1
+    assert doc["schema"] == "twipjax.frozen_controller" and doc["version"] == 2
     assert doc["provenance"]["seed"] == 3 and doc["mode"] == "mtte"
     again = FrozenController.load(path)
     assert again.config == ctrl.config
@@ -113,7 +113,16 @@ def _doc():
 
 
 @pytest.mark.parametrize("mutate,field", [
-    (lambda d: d.update(version=2), "version"),
+    (lambda d: d.update(version=3), "version"),
+    (lambda d: d.pop("switching"), "switching"),
+    (lambda d: d["switching"].update(release_ratio=0.0), "switching.release_ratio"),
+    (lambda d: d["switching"].update(release_ratio=1.2), "switching.release_ratio"),
+    (lambda d: d["switching"].update(blend_width=-0.1), "switching.blend_width"),
+    (lambda d: d["switching"].update(friction_gain=math.inf), "switching.friction_gain"),
+    (lambda d: d["switching"].update(friction_time_constant_s=0.0),
+     "switching.friction_time_constant_s"),
+    (lambda d: d["switching"].update(hysteresis=True), "switching.hysteresis"),
+    (lambda d: d["robot"].pop("g"), "robot.g"),
     (lambda d: d.update(schema="twipjax.robot"), "schema"),
     (lambda d: d["gains"].pop("K_P_v"), "gains.K_P_v"),
     (lambda d: d["gains"].update(K_P_theta=120.0), "gains.K_P_theta"),
@@ -135,6 +144,19 @@ def test_load_rejects_bad_files_naming_the_field(tmp_path, mutate, field):
     path.write_text(json.dumps(doc))  # json.dumps writes NaN as a literal, which must be refused
     with pytest.raises(ValueError, match=field.replace(".", r"\.")):
         FrozenController.load(path)
+
+
+def test_version_1_files_load_as_the_plain_switch(tmp_path):
+    doc = _doc()
+    doc["version"] = 1
+    doc.pop("switching")
+    doc["robot"].pop("g")
+    old = FrozenController.from_dict(doc)
+    assert old.config.switching == FrozenController.paper().config.switching
+    assert old.config.robot["g"] == 9.81
+    doc["switching"] = _doc()["switching"]  # a v2 section in a v1 file is refused
+    with pytest.raises(ValueError, match="switching"):
+        FrozenController.from_dict(doc)
 
 
 def test_faults_latch_zero_torque_until_reset():

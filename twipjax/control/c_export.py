@@ -27,6 +27,8 @@ def _c(x: float) -> str:
 def c_header(config: FrozenConfig) -> str:
     """The header text for one frozen configuration."""
     rob = config.robot
+    sw = config.switching
+    m_t = rob["m_body"] + 2.0 * rob["m_wheel"]
     k = 2.0 * rob["J_wheel"] / (config.alpha * (rob["m_body"] + 2.0 * rob["m_wheel"]) * rob["r"])
     consts = {
         "TWIP_DT": config.dt,
@@ -42,6 +44,14 @@ def c_header(config: FrozenConfig) -> str:
         "TWIP_TORQUE_LIMIT": config.torque_limit,
         "TWIP_MAX_STEP": config.max_wheel_speed * config.dt,
         "TWIP_FALL_ANGLE": math.radians(config.fall_angle_deg),
+        "TWIP_BETA_INDICATOR": config.dt / (sw["indicator_time_constant"] + config.dt),
+        "TWIP_BETA_FRICTION": config.dt / (sw["friction_time_constant"] + config.dt),
+        "TWIP_WEIGHT": m_t * rob["g"],
+        "TWIP_DEMAND_NORM": (m_t * rob["r"] ** 2 + 2.0 * rob["J_wheel"]) * rob["wheel_acc_max"],
+        "TWIP_FRICTION_GAIN": sw["friction_gain"],
+        "TWIP_DEMAND_GAIN": sw["demand_gain"],
+        "TWIP_RELEASE_RATIO": sw["release_ratio"],
+        "TWIP_BLEND_WIDTH": sw["blend_width"],
     }
     lines = "\n".join(f"static const double {name} = {_c(v)};" for name, v in consts.items())
     prov = config.provenance
@@ -68,6 +78,7 @@ typedef struct {{
     double init_rate[2];
     double angle[2], rate[2], wheel_acc[2];
     double pitch_rate, pitch_acc, chassis_acc, vel_int, yaw_int;
+    double indicator, gate, friction;   /* switch memory: filtered eta, last gate, mu estimate */
 }} twip_state;
 
 typedef struct {{
@@ -81,10 +92,12 @@ typedef struct {{
 typedef struct {{
     double torque[2];                    /* commands (left, right), N*m */
     double u_pitch, u_vel, tau, tau_max, eta[2], limiter;
+    double threshold, indicator, friction_estimate;
     int fault;
 }} twip_outputs;
 
 static inline double twip_pos_(double x) {{ return x > 0.0 ? x : 0.0; }}
+static inline double twip_h_(double x) {{ return x > 0.0 ? 1.0 : 0.0; }}
 static inline double twip_sat_(double x) {{
     double y = x > -TWIP_TORQUE_LIMIT ? x : -TWIP_TORQUE_LIMIT;
     return y < TWIP_TORQUE_LIMIT ? y : TWIP_TORQUE_LIMIT;
@@ -94,6 +107,7 @@ static inline void twip_reset(twip_state *s, double rate_left, double rate_right
     int i;
     for (i = 0; i < 2; ++i) s->angle[i] = s->rate[i] = s->wheel_acc[i] = 0.0;
     s->pitch_rate = s->pitch_acc = s->chassis_acc = s->vel_int = s->yaw_int = 0.0;
+    s->indicator = s->gate = s->friction = 0.0;
     s->started = 0;
     s->fault = 0;
     s->init_rate[0] = rate_left;
@@ -112,7 +126,7 @@ static inline void twip_step(twip_state *s, const twip_inputs *in, twip_outputs 
     double angle[2], rate[2], wacc[2], eta[2];
     double pacc_raw, pacc, sn, co, vdot_raw, cacc, norm, v_wheel, e_v, vel_int, u_pitch, u_vel_cmd;
     double e_yaw, yaw_int, u_yaw, force, pendulum, tau_max, gate, limited_input, bound, clipped;
-    double limited, tau;
+    double limited, tau, indicator, friction, demand, threshold;
     const double *x = &in->v_ref;
     int i;
     if (s->fault) {{ twip_trip_(s, out, s->fault); return; }}
@@ -128,6 +142,7 @@ static inline void twip_step(twip_state *s, const twip_inputs *in, twip_outputs 
         }}
         s->pitch_rate = in->pitch_rate;
         s->pitch_acc = s->chassis_acc = s->vel_int = s->yaw_int = 0.0;
+        s->indicator = s->gate = s->friction = 0.0;
         s->started = 1;
     }}
     for (i = 0; i < 2; ++i) {{
@@ -161,12 +176,29 @@ static inline void twip_step(twip_state *s, const twip_inputs *in, twip_outputs 
     pendulum = TWIP_M_BODY * TWIP_L * (in->pitch_rate * in->pitch_rate * sn - pacc * co);
     tau_max = (TWIP_MTT_K + TWIP_R) * force + TWIP_MTT_K * pendulum;           /* eq. (12) */
 
+    /* the switch: filtered indicator, adaptive threshold, hysteresis, blend */
+    indicator = s->indicator + TWIP_BETA_INDICATOR * ((eta[0] > eta[1] ? eta[0] : eta[1]) - s->indicator);
+    friction = s->friction + TWIP_BETA_FRICTION * (fabs(force) / TWIP_WEIGHT - s->friction);
+    demand = fabs(u_vel_cmd) / TWIP_DEMAND_NORM;
+    threshold = TWIP_ETA_THRESHOLD + TWIP_FRICTION_GAIN * friction + TWIP_DEMAND_GAIN * demand;
 #if TWIP_MODE == TWIP_MODE_PID
     gate = 0.0;
 #elif TWIP_MODE == TWIP_MODE_MTTE
     gate = 1.0;
 #else
-    gate = ((eta[0] > eta[1] ? eta[0] : eta[1]) - TWIP_ETA_THRESHOLD > 0.0) ? 1.0 : 0.0;
+    {{
+    double x_sw, above, hold, ramp, y;
+    x_sw = indicator - threshold;
+    above = twip_h_(x_sw);
+    hold = twip_h_(threshold - indicator) - twip_h_(TWIP_RELEASE_RATIO * threshold - indicator);
+    if (TWIP_BLEND_WIDTH > 0.0) {{
+        y = x_sw / TWIP_BLEND_WIDTH - 0.5;
+        ramp = 0.5 + (y - twip_pos_(y - 0.5) + twip_pos_(-y - 0.5));
+    }} else {{
+        ramp = 1.0;
+    }}
+    gate = above * ramp + hold * s->gate;
+    }}
 #endif
 #if TWIP_MODE == TWIP_MODE_MTTE
     limited_input = u_pitch + u_vel_cmd;
@@ -190,6 +222,9 @@ static inline void twip_step(twip_state *s, const twip_inputs *in, twip_outputs 
     out->eta[0] = eta[0];
     out->eta[1] = eta[1];
     out->limiter = gate;
+    out->threshold = threshold;
+    out->indicator = indicator;
+    out->friction_estimate = friction;
     out->fault = 0;
     for (i = 0; i < 2; ++i) {{
         s->angle[i] = angle[i];
@@ -201,6 +236,9 @@ static inline void twip_step(twip_state *s, const twip_inputs *in, twip_outputs 
     s->chassis_acc = cacc;
     s->vel_int = vel_int;
     s->yaw_int = yaw_int;
+    s->indicator = indicator;
+    s->gate = gate;
+    s->friction = friction;
 }}
 
 #endif /* TWIP_CONTROLLER_H */

@@ -17,15 +17,36 @@ Errors are reference minus measurement and the longitudinal gains are **negative
 τ is the total longitudinal torque; the MTT limit acts on it (or on u_vel) and so is shared
 equally by the two wheels. u_yaw > 0 turns the robot counter-clockwise.
 
-The switching law with temperature T (``params.temperature``)::
+The switching law with temperature T (``params.temperature``), for the proposed mode (Case 3)::
 
-    gate = H(max_i η_i − η*)            (T = 0, exact)   |  sigmoid((max_i η_i − η*) / T)   (T > 0)
-    u_vel' = gate · clip(u_vel, ±|τ̂_max|) + (1 − gate) · u_vel
+    ζ_k    = ζ_{k−1} + β_ζ (max_i η_i − ζ_{k−1})          indicator low-pass (β_ζ = 1: none)
+    η*_k   = η* + k_μ μ̂_k + k_a d_k                       threshold (k_μ = k_a = 0: the paper's)
+    above  = S(ζ_k − η*_k),   hold = S(η*_k − ζ_k) − S(ρ_off η*_k − ζ_k)
+    ramp   = 0.5 + C((ζ_k − η*_k) / w − 0.5, 0.5)         (w = 0: ramp = 1)
+    gate_k = above · ramp + hold · gate_{k−1}
+    u_vel' = gate_k · C(u_vel, |τ̂_max| + ρ dt) + (1 − gate_k) · u_vel
 
-with the clip relaxed by :func:`twipjax.smoothing.soft_clip` at a torque width ``T · 2 τ_max``
-(T is a fraction of full scale for both η, whose full scale is 1, and the torque). At T = 0 the
-law is exactly the paper's non-smooth switch; the same code serves all three modes and both
-temperatures (``mode`` is a traced integer, so the three controllers can be ``vmap``-ed).
+with ``S`` = :func:`~twipjax.smoothing.soft_step` and ``C`` = :func:`~twipjax.smoothing.soft_clip`
+at temperature T (the torque clip at a width ``T · 2 τ_max``). At T = 0 this is the exact,
+non-smooth law; every chattering-free variant is the same law with other
+:class:`SwitchingParams`:
+
+* **plain** (the paper): no filter, ρ_off = 1 (then ``hold`` is identically 0), w = 0:
+  ``gate = H(max_i η_i − η*)``.
+* **hysteresis**: the limit engages above η* and releases only below ρ_off η* (0 < ρ_off < 1);
+  in between the gate keeps its last value.
+* **filtered**: ζ is the indicator low-passed with time constant τ_ζ (``indicator_time_constant``).
+* **blend**: the limit engages gradually, ``gate = clip((ζ − η*) / w, 0, 1)``.
+* **friction-adaptive** threshold (the paper's §5 suggestion): ``μ̂`` is the friction in use,
+  ``|F̂_d| / ((m_B + 2 m_W) g)`` (eq. 10) low-passed with ``friction_time_constant`` — a lower
+  bound on μ_s while the wheels grip and ≈ μ_k while they slide — and
+  ``d = |u_vel| / ((m_B + 2 m_W) r² + 2 J_W) / ω̇_max`` is the wheel acceleration the velocity loop
+  demands on a gripping floor (no-slip eq. 1 at θ = 0) as a fraction of ω̇_max, so that
+  ``η*_k`` grows with the acceleration the tracking task needs and with the friction the surface
+  has shown it can carry.
+
+For ``pid`` the gate is 0 and for ``mtte`` it is 1 (applied to the *total* input); ``mode`` is a
+traced integer, so the three controllers can be ``vmap``-ed.
 
 Signal processing (per control period dt): the absolute wheel angle is encoder + pitch; ω and ω̇
 are backward differences of it; θ̈ is the backward difference of the gyro; V̇ inverts eq. (7) with
@@ -71,6 +92,22 @@ from twipjax.dynamics.sensors import Measurement
 from twipjax.smoothing import soft_clip, soft_step
 
 
+class SwitchingParams(NamedTuple):
+    """Parameters of the proposed limiter's switch (module docstring); the defaults are the paper's
+    plain switch."""
+
+    release_ratio: Any = 1.0  # () ρ_off in (0, 1]: release below ρ_off η* (1: no hysteresis)
+    indicator_time_constant: Any = 0.0  # () s, τ_ζ >= 0: low-pass on max_i η_i (0: none)
+    blend_width: Any = 0.0  # () w >= 0, η units: the limit ramps in over [η*, η* + w] (0: switch)
+    friction_gain: Any = 0.0  # () k_μ >= 0: η* grows by k_μ μ̂
+    demand_gain: Any = 0.0  # () k_a >= 0: η* grows by k_a d
+    friction_time_constant: Any = 0.05  # () s, > 0: low-pass of the friction-in-use estimate μ̂
+
+
+PLAIN_SWITCH = SwitchingParams()
+"""The paper's on-off switch."""
+
+
 class ControllerParams(NamedTuple):
     """Controller parameters: a pytree that optax can update (``mode`` excepted)."""
 
@@ -84,6 +121,7 @@ class ControllerParams(NamedTuple):
     dt: Any  # () s, control period
     mode: Any  # () int, MODES[name]
     model: RobotParams  # nominal robot model used by the estimators
+    switching: SwitchingParams = PLAIN_SWITCH  # the proposed limiter's switch
 
 
 class Reference(NamedTuple):
@@ -105,6 +143,9 @@ class ControllerState(NamedTuple):
     vel_integral: Any  # () m, ∫(V_ref − V) dt
     yaw_integral: Any  # () rad, ∫(ψ̇_ref − ψ̇) dt
     slip_observer: Any  # () λ̂ of eq. (5) (diagnostic baseline)
+    indicator: Any  # () ζ, low-passed max_i η_i
+    gate: Any  # () last limiter gate in [0, 1]
+    friction_estimate: Any  # () μ̂, friction in use
 
 
 class ControllerInfo(NamedTuple):
@@ -124,6 +165,9 @@ class ControllerInfo(NamedTuple):
     driving_force: Any  # () N, F̂_d of eq. (10)
     u_yaw: Any  # () N·m
     slip_observer: Any  # () λ̂ of eq. (5)
+    threshold: Any  # () η*_k, the (possibly adaptive) switching threshold
+    indicator: Any  # () ζ, the (possibly filtered) indicator the switch compares with η*_k
+    friction_estimate: Any  # () μ̂
 
 
 def paper_controller(mode: str = "proposed", model: RobotParams | None = None, **overrides):
@@ -194,6 +238,7 @@ def validate_controller(params: ControllerParams) -> ControllerParams:
     dt = scalar("dt")
     if dt <= 0:
         raise ValueError(f"controller field 'dt': must be > 0, got {dt}")
+    switching = validate_switching(params.switching)
     mode = params.mode
     if isinstance(mode, str):
         if mode not in MODES:
@@ -205,8 +250,35 @@ def validate_controller(params: ControllerParams) -> ControllerParams:
     return ControllerParams(
         gains=gains, yaw_gains=yaw, eta_threshold=eta, alpha=alpha, temperature=temperature,
         filter_time_constant=tau_f, mtt_slew_rate=slew, dt=dt, mode=int(mode),
-        model=validate_robot(params.model),
+        model=validate_robot(params.model), switching=switching,
     )
+
+
+def validate_switching(switching: SwitchingParams) -> SwitchingParams:
+    """Check concrete :class:`SwitchingParams`; raise ``ValueError`` naming the field."""
+    if not isinstance(switching, SwitchingParams):
+        raise ValueError(f"controller field 'switching': expected SwitchingParams, got "
+                         f"{type(switching).__name__}")
+    values = {}
+    for name in SwitchingParams._fields:
+        raw = getattr(switching, name)
+        try:
+            a = np.asarray(raw, dtype=float)
+        except (TypeError, ValueError):
+            raise ValueError(f"switching field {name!r}: expected a number, got {raw!r}") from None
+        if a.shape != () or not math.isfinite(float(a)):
+            raise ValueError(f"switching field {name!r}: expected a finite scalar, got {raw!r}")
+        values[name] = float(a)
+    if not 0 < values["release_ratio"] <= 1:
+        raise ValueError(f"switching field 'release_ratio': need 0 < ρ_off <= 1, got "
+                         f"{values['release_ratio']}")
+    for name in ("indicator_time_constant", "blend_width", "friction_gain", "demand_gain"):
+        if values[name] < 0:
+            raise ValueError(f"switching field {name!r}: must be >= 0, got {values[name]}")
+    if values["friction_time_constant"] <= 0:
+        raise ValueError("switching field 'friction_time_constant': must be > 0, got "
+                         f"{values['friction_time_constant']}")
+    return SwitchingParams(**values)
 
 
 def params_from_frozen(config, model: RobotParams | None = None) -> ControllerParams:
@@ -222,6 +294,7 @@ def params_from_frozen(config, model: RobotParams | None = None) -> ControllerPa
         eta_threshold=config.eta_threshold, alpha=config.alpha, temperature=0.0,
         filter_time_constant=config.filter_time_constant, mtt_slew_rate=config.mtt_slew_rate,
         dt=config.dt, mode=MODES[config.mode], model=rob,
+        switching=SwitchingParams(**config.switching),
     ))
 
 
@@ -240,19 +313,44 @@ def init_state(measurement: Measurement, params: ControllerParams, wheel_rate=(0
         vel_integral=zero,
         yaw_integral=zero,
         slip_observer=zero,
+        indicator=zero,
+        gate=zero,
+        friction_estimate=zero,
     )
 
 
-def switching_limiter(u_pitch, u_vel, eta, tau_max, params: ControllerParams):
+def switching_threshold(friction_estimate, demand, params: ControllerParams):
+    """η*_k = η* + k_μ μ̂ + k_a d (module docstring); the paper's constant η* by default."""
+    sw = params.switching
+    return params.eta_threshold + sw.friction_gain * friction_estimate + sw.demand_gain * demand
+
+
+def limiter_gate(indicator, threshold, gate_prev, switching: SwitchingParams, temperature):
+    """The proposed limiter's gate in [0, 1] (module docstring), exact at ``temperature`` 0.
+
+    ``indicator``: () ζ; ``threshold``: () η*_k > 0; ``gate_prev``: () the last gate. The plain
+    switch (``PLAIN_SWITCH``) gives ``soft_step(ζ − η*, T)`` and ignores ``gate_prev``.
+    """
+    x = indicator - threshold
+    above = soft_step(x, temperature)
+    hold = (soft_step(threshold - indicator, temperature)
+            - soft_step(switching.release_ratio * threshold - indicator, temperature))
+    width = switching.blend_width
+    safe = jnp.where(width > 0, width, 1.0)
+    ramp = jnp.where(width > 0, 0.5 + soft_clip(x / safe - 0.5, 0.5, temperature), 1.0)
+    return above * ramp + hold * gate_prev
+
+
+def switching_limiter(u_pitch, u_vel, switch, tau_max, params: ControllerParams):
     """The MTT limiter of the three modes at temperature ``params.temperature`` (Fig. 5, 6).
 
-    ``u_pitch``, ``u_vel``: () N·m commands; ``eta``: (2,) slip indicators; ``tau_max``: () N·m,
-    eq. (12). Returns ``(tau, u_vel_limited, gate)``: the total torque, the velocity input after the
-    limiter (for ``mtte``: ``tau − u_pitch``) and the gate in [0, 1].
+    ``u_pitch``, ``u_vel``: () N·m commands; ``switch``: () the proposed mode's gate in [0, 1]
+    (:func:`limiter_gate`); ``tau_max``: () N·m, eq. (12). Returns ``(tau, u_vel_limited, gate)``:
+    the total torque, the velocity input after the limiter (for ``mtte``: ``tau − u_pitch``) and
+    the gate in [0, 1] that was applied (0 for ``pid``, 1 for ``mtte``).
     """
     mode = jnp.asarray(params.mode)
     is_mtte = mode == MODES["mtte"]
-    switch = soft_step(jnp.max(eta) - params.eta_threshold, params.temperature)
     gate = jnp.where(mode == MODES["pid"], 0.0, jnp.where(is_mtte, 1.0, switch))
     limited_input = jnp.where(is_mtte, u_pitch + u_vel, u_vel)
     torque_width = params.temperature * 2.0 * params.model.torque_max
@@ -300,7 +398,17 @@ def controller_step(state: ControllerState, measurement: Measurement, reference:
     tau_max = est.max_transmissible_torque(
         force, measurement.pitch, measurement.pitch_rate, pitch_acc, params.alpha, model)
 
-    tau, u_vel, gate = switching_limiter(u_pitch, u_vel_cmd, eta, tau_max, params)
+    # The switch (module docstring): filtered indicator, adaptive threshold, hysteresis, blend.
+    sw = params.switching
+    beta_ind = dt / (sw.indicator_time_constant + dt)
+    indicator = state.indicator + beta_ind * (jnp.max(eta) - state.indicator)
+    beta_mu = dt / (sw.friction_time_constant + dt)
+    friction_estimate = state.friction_estimate + beta_mu * (
+        est.friction_in_use(force, model) - state.friction_estimate)
+    demand = est.demanded_wheel_acceleration(u_vel_cmd, model)
+    threshold = switching_threshold(friction_estimate, demand, params)
+    switch = limiter_gate(indicator, threshold, state.gate, sw, params.temperature)
+    tau, u_vel, gate = switching_limiter(u_pitch, u_vel_cmd, switch, tau_max, params)
     torques = jnp.clip(jnp.stack([0.5 * (tau - u_yaw), 0.5 * (tau + u_yaw)]),
                        -model.torque_max, model.torque_max)
 
@@ -311,10 +419,12 @@ def controller_step(state: ControllerState, measurement: Measurement, reference:
         wheel_angle=angle, wheel_rate=wheel_rate, wheel_acc=wheel_acc,
         pitch_rate=measurement.pitch_rate, pitch_acc=pitch_acc, chassis_acc=chassis_acc,
         vel_integral=vel_integral, yaw_integral=yaw_integral, slip_observer=slip_observer,
+        indicator=indicator, gate=gate, friction_estimate=friction_estimate,
     )
     info = ControllerInfo(
         u_pitch=u_pitch, u_vel=u_vel, u_vel_command=u_vel_cmd, tau=tau, tau_max=tau_max, eta=eta,
         limiter=gate, v_wheel=v_wheel, chassis_acc=chassis_acc, wheel_acc=wheel_acc,
         pitch_acc=pitch_acc, driving_force=force, u_yaw=u_yaw, slip_observer=slip_observer,
+        threshold=threshold, indicator=indicator, friction_estimate=friction_estimate,
     )
     return torques, new_state, info

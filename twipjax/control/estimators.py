@@ -85,3 +85,20 @@ def max_transmissible_torque(force, pitch, pitch_rate, pitch_acc, alpha, params:
     k = 2.0 * params.J_wheel / (alpha * (params.m_body + 2.0 * params.m_wheel) * params.r)
     pendulum = params.m_body * params.l * (pitch_rate**2 * jnp.sin(pitch) - pitch_acc * jnp.cos(pitch))
     return (k + params.r) * force + k * pendulum
+
+
+def friction_in_use(force, params: RobotParams):
+    """``|F̂_d| / ((m_B + 2 m_W) g)``: the friction coefficient the ground is carrying.
+
+    A lower bound on μ_s while the wheels grip; ≈ μ_k while they slide (the ground then transmits
+    the kinetic force). The normal force is the static weight (the pendulum's vertical reaction is
+    left out).
+    """
+    return jnp.abs(force) / ((params.m_body + 2.0 * params.m_wheel) * params.g)
+
+
+def demanded_wheel_acceleration(u_vel, params: RobotParams):
+    """``|u_vel| / (((m_B + 2 m_W) r² + 2 J_W) ω̇_max)``: the wheel acceleration the velocity
+    input asks for on a gripping floor (the no-slip eq. 1 at θ = 0), as a fraction of ω̇_max."""
+    m_t = params.m_body + 2.0 * params.m_wheel
+    return jnp.abs(u_vel) / ((m_t * params.r**2 + 2.0 * params.J_wheel) * params.wheel_acc_max)

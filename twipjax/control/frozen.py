@@ -13,17 +13,24 @@ Safety: a NaN or inf input, an encoder jump larger than ``max_wheel_speed · dt`
 ``fall_angle_deg`` latches a fault; from then on ``step`` returns zero torque until ``reset()``.
 Nothing in the law divides by the wheel speed.
 
-File format (``frozen_controller.json``, schema ``twipjax.frozen_controller`` version 1)::
+File format (``frozen_controller.json``, schema ``twipjax.frozen_controller`` version 2)::
 
     {"schema": "twipjax.frozen_controller", "version": 1,
      "mode": "pid" | "mtte" | "proposed", "control_period_s": 0.001,
      "gains": {"K_P_theta", "K_D_theta", "K_P_v", "K_I_v"  (all < 0), "K_P_yaw", "K_I_yaw" (>= 0)},
      "eta_threshold": η* (> 0), "alpha": α (0 < α <= 1),
-     "robot": {"r", "J_wheel", "m_body", "m_wheel", "l", "l_imu", "wheel_acc_max"} (all > 0),
+     "robot": {"r", "J_wheel", "m_body", "m_wheel", "l", "l_imu", "wheel_acc_max", "g"} (all > 0),
      "torque_limit_nm": per-wheel command limit (> 0),
      "signal_processing": {"filter_time_constant_s" (>= 0), "mtt_slew_rate_nm_per_s" (>= 0),
                            "max_wheel_speed_rad_s" (> 0), "fall_angle_deg" (0 < · < 90)},
+     "switching": {"release_ratio" (0 < · <= 1), "indicator_time_constant_s" (>= 0),
+                   "blend_width" (>= 0), "friction_gain" (>= 0), "demand_gain" (>= 0),
+                   "friction_time_constant_s" (> 0)},
      "provenance": {"twipjax_version", "git_commit", "source", "loss", "seed"}}
+
+``switching`` is the proposed limiter's switch (plain, hysteresis, filtered indicator, blend,
+friction-adaptive threshold; see :mod:`twipjax.control.controller`). Version 1 files (no
+``switching``, no ``robot.g``) still load: they get the paper's plain switch and g = 9.81 m/s².
 """
 
 from __future__ import annotations
@@ -48,10 +55,23 @@ from twipjax.dynamics.params import RobotParams
 from twipjax.jsonio import atomic_write_json, check_document, finite_float, read_json
 
 SCHEMA = "twipjax.frozen_controller"
-VERSION = 1
+VERSION = 2
+READABLE_VERSIONS = (1, 2)
 GAIN_NAMES = ("K_P_theta", "K_D_theta", "K_P_v", "K_I_v")
 YAW_GAIN_NAMES = ("K_P_yaw", "K_I_yaw")
-ROBOT_FIELDS = ("r", "J_wheel", "m_body", "m_wheel", "l", "l_imu", "wheel_acc_max")
+ROBOT_FIELDS = ("r", "J_wheel", "m_body", "m_wheel", "l", "l_imu", "wheel_acc_max", "g")
+SWITCHING_FIELDS = {  # JSON name -> SwitchingParams field
+    "release_ratio": "release_ratio",
+    "indicator_time_constant_s": "indicator_time_constant",
+    "blend_width": "blend_width",
+    "friction_gain": "friction_gain",
+    "demand_gain": "demand_gain",
+    "friction_time_constant_s": "friction_time_constant",
+}
+PLAIN_SWITCHING = {"release_ratio": 1.0, "indicator_time_constant": 0.0, "blend_width": 0.0,
+                   "friction_gain": 0.0, "demand_gain": 0.0, "friction_time_constant": 0.05}
+"""The paper's plain switch (as :data:`twipjax.control.controller.PLAIN_SWITCH`)."""
+V1_GRAVITY = 9.81
 PROCESSING_FIELDS = ("filter_time_constant_s", "mtt_slew_rate_nm_per_s", "max_wheel_speed_rad_s",
                      "fall_angle_deg")
 PROVENANCE_FIELDS = ("twipjax_version", "git_commit", "source", "loss", "seed")
@@ -95,6 +115,7 @@ class FrozenConfig:
     max_wheel_speed: float
     fall_angle_deg: float
     provenance: dict = field(default_factory=dict)
+    switching: dict = field(default_factory=lambda: dict(PLAIN_SWITCHING))
 
     def to_dict(self) -> dict:
         return {
@@ -113,15 +134,20 @@ class FrozenConfig:
                 "max_wheel_speed_rad_s": self.max_wheel_speed,
                 "fall_angle_deg": self.fall_angle_deg,
             },
+            "switching": {k: self.switching[f] for k, f in SWITCHING_FIELDS.items()},
             "provenance": dict(self.provenance),
         }
 
     @staticmethod
     def from_dict(doc: Any) -> FrozenConfig:
         """Validate a document; every error names the offending field."""
-        check_document(doc, SCHEMA, VERSION)
+        if not isinstance(doc, dict) or doc.get("version") not in READABLE_VERSIONS:
+            check_document(doc, SCHEMA, VERSION)  # raises with the standard message
+        check_document(doc, SCHEMA, doc["version"])
+        v1 = doc["version"] == 1
         _no_unknown(doc, ("schema", "version", "mode", "control_period_s", "gains", "eta_threshold",
-                          "alpha", "robot", "torque_limit_nm", "signal_processing", "provenance"), "")
+                          "alpha", "robot", "torque_limit_nm", "signal_processing", "provenance")
+                    + (() if v1 else ("switching",)), "")
         mode = doc.get("mode")
         if mode not in MODES:
             raise ValueError(f"field 'mode': expected one of {sorted(MODES)}, got {mode!r}")
@@ -145,8 +171,10 @@ class FrozenConfig:
         if not 0 < alpha <= 1:
             raise ValueError(f"field 'alpha': need 0 < α <= 1, got {alpha}")
         rob = _section(doc, "robot")
-        _no_unknown(rob, ROBOT_FIELDS, "robot")
-        robot = {k: _number(rob, k, "robot") for k in ROBOT_FIELDS}
+        robot_fields = ROBOT_FIELDS[:-1] if v1 else ROBOT_FIELDS
+        _no_unknown(rob, robot_fields, "robot")
+        robot = {k: _number(rob, k, "robot") for k in robot_fields}
+        robot.setdefault("g", V1_GRAVITY)
         for k, v in robot.items():
             if v <= 0:
                 raise ValueError(f"field 'robot.{k}': must be > 0, got {v}")
@@ -163,6 +191,20 @@ class FrozenConfig:
             raise ValueError("field 'signal_processing.max_wheel_speed_rad_s': must be > 0")
         if not 0 < proc["fall_angle_deg"] < 90:
             raise ValueError("field 'signal_processing.fall_angle_deg': need 0 < angle < 90")
+        switching = dict(PLAIN_SWITCHING)
+        if not v1:
+            sw = _section(doc, "switching")
+            _no_unknown(sw, tuple(SWITCHING_FIELDS), "switching")
+            for k, f in SWITCHING_FIELDS.items():
+                switching[f] = _number(sw, k, "switching")
+            if not 0 < switching["release_ratio"] <= 1:
+                raise ValueError("field 'switching.release_ratio': need 0 < ρ_off <= 1, got "
+                                 f"{switching['release_ratio']}")
+            for k in ("indicator_time_constant_s", "blend_width", "friction_gain", "demand_gain"):
+                if switching[SWITCHING_FIELDS[k]] < 0:
+                    raise ValueError(f"field 'switching.{k}': must be >= 0")
+            if switching["friction_time_constant"] <= 0:
+                raise ValueError("field 'switching.friction_time_constant_s': must be > 0")
         prov = doc.get("provenance", {})
         if not isinstance(prov, dict):
             raise ValueError("field 'provenance': expected an object")
@@ -172,7 +214,7 @@ class FrozenConfig:
             robot=robot, torque_limit=limit, filter_time_constant=proc["filter_time_constant_s"],
             mtt_slew_rate=proc["mtt_slew_rate_nm_per_s"],
             max_wheel_speed=proc["max_wheel_speed_rad_s"], fall_angle_deg=proc["fall_angle_deg"],
-            provenance=dict(prov),
+            provenance=dict(prov), switching=switching,
         )
 
 
@@ -188,6 +230,7 @@ def paper_config(mode: str = "proposed", robot: RobotParams | None = None) -> Fr
         "signal_processing": {"filter_time_constant_s": 0.0, "mtt_slew_rate_nm_per_s": MTT_SLEW_RATE,
                               "max_wheel_speed_rad_s": DEFAULT_MAX_WHEEL_SPEED,
                               "fall_angle_deg": FALL_ANGLE_DEG},
+        "switching": {k: PLAIN_SWITCHING[f] for k, f in SWITCHING_FIELDS.items()},
         "provenance": {"twipjax_version": __version__, "git_commit": None, "source": "paper defaults",
                        "loss": None, "seed": None},
     }
@@ -215,9 +258,27 @@ def config_from_params(params, provenance: dict | None = None) -> FrozenConfig:
             "filter_time_constant_s": float(params.filter_time_constant),
             "mtt_slew_rate_nm_per_s": float(params.mtt_slew_rate),
             "max_wheel_speed_rad_s": DEFAULT_MAX_WHEEL_SPEED, "fall_angle_deg": FALL_ANGLE_DEG},
+        "switching": {k: float(getattr(params.switching, f)) for k, f in SWITCHING_FIELDS.items()},
         "provenance": prov,
     }
     return FrozenConfig.from_dict(doc)
+
+
+def _step(x: float) -> float:
+    return 1.0 if x > 0 else 0.0
+
+
+def switch_gate(indicator, threshold, gate_prev, release_ratio, blend_width):
+    """The exact (T = 0) gate of :func:`twipjax.control.controller.limiter_gate`, in floats."""
+    x = indicator - threshold
+    above = _step(x)
+    hold = _step(threshold - indicator) - _step(release_ratio * threshold - indicator)
+    if blend_width > 0:
+        y = x / blend_width - 0.5
+        ramp = 0.5 + (y - max(y - 0.5, 0.0) + max(-y - 0.5, 0.0))
+    else:
+        ramp = 1.0
+    return above * ramp + hold * gate_prev
 
 
 class FrozenController:
@@ -232,6 +293,12 @@ class FrozenController:
         self._k = 2.0 * rob["J_wheel"] / (c.alpha * (rob["m_body"] + 2.0 * rob["m_wheel"]) * rob["r"])
         self._max_step = c.max_wheel_speed * c.dt
         self._fall = math.radians(c.fall_angle_deg)
+        sw = c.switching
+        self._beta_ind = c.dt / (sw["indicator_time_constant"] + c.dt)
+        self._beta_mu = c.dt / (sw["friction_time_constant"] + c.dt)
+        m_t = rob["m_body"] + 2.0 * rob["m_wheel"]
+        self._weight = m_t * rob["g"]
+        self._demand_norm = (m_t * rob["r"] ** 2 + 2.0 * rob["J_wheel"]) * rob["wheel_acc_max"]
         self.reset()
 
     # -- construction -------------------------------------------------------------------------
@@ -271,6 +338,9 @@ class FrozenController:
         self._chassis_acc = 0.0
         self._vel_int = 0.0
         self._yaw_int = 0.0
+        self._indicator = 0.0
+        self._gate = 0.0
+        self._mu = 0.0
         self._started = True
 
     def _trip(self, reason: str):
@@ -329,13 +399,19 @@ class FrozenController:
         pendulum = rob["m_body"] * rob["l"] * (pitch_rate**2 * s - pacc * co)
         tau_max = (self._k + r) * force + self._k * pendulum  # eq. (12)
 
+        sw = c.switching
+        indicator = self._indicator + self._beta_ind * (max(eta) - self._indicator)
+        mu = self._mu + self._beta_mu * (abs(force) / self._weight - self._mu)
+        demand = abs(u_vel_cmd) / self._demand_norm
+        threshold = c.eta_threshold + sw["friction_gain"] * mu + sw["demand_gain"] * demand
         mtte = self._mode == MODES["mtte"]
         if self._mode == MODES["pid"]:
             gate = 0.0
         elif mtte:
             gate = 1.0
         else:
-            gate = 1.0 if max(eta) - c.eta_threshold > 0 else 0.0
+            gate = switch_gate(indicator, threshold, self._gate, sw["release_ratio"],
+                               sw["blend_width"])
         limited_input = u_pitch + u_vel_cmd if mtte else u_vel_cmd
         bound = abs(tau_max) + c.mtt_slew_rate * dt
         clipped = limited_input - max(limited_input - bound, 0.0) + max(-limited_input - bound, 0.0)
@@ -353,8 +429,12 @@ class FrozenController:
         self._chassis_acc = cacc
         self._vel_int = vel_int
         self._yaw_int = yaw_int
+        self._indicator = indicator
+        self._gate = gate
+        self._mu = mu
         self.last_info = {
             "fault": None, "u_pitch": u_pitch, "u_vel": tau - u_pitch, "tau": tau,
             "tau_max": tau_max, "eta": eta, "limiter": gate, "u_yaw": u_yaw, "v_wheel": v_wheel,
+            "threshold": threshold, "indicator": indicator, "friction_estimate": mu,
         }
         return tau_l, tau_r
