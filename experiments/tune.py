@@ -173,15 +173,15 @@ def main(argv=None):
     key = jax.random.PRNGKey(args.seed + 7)
     for name, point in points:
         g = value_and_grad(point, check_idx, steps_sim, t_end, f_end, args.seed)[1]
-        gv = tu.flatten(g)
+        gv = tu.flatten(g, tu.PAPER_FIELDS)
         dirs = [gv / (np.linalg.norm(gv) + 1e-30)]
         key, sub = jax.random.split(key)
         r = np.asarray(jax.random.normal(sub, gv.shape))
         dirs.append(r / np.linalg.norm(r))
         for j, d in enumerate(dirs):
-            pv = tu.flatten(point)
-            up = tu.unflatten(jnp.asarray(pv + h * d, jnp.float32))
-            dn = tu.unflatten(jnp.asarray(pv - h * d, jnp.float32))
+            pv = tu.flatten(point, tu.PAPER_FIELDS)
+            up = tu.unflatten(jnp.asarray(pv + h * d, jnp.float32), tu.PAPER_FIELDS, point)
+            dn = tu.unflatten(jnp.asarray(pv - h * d, jnp.float32), tu.PAPER_FIELDS, point)
             fd = (float(exact_loss(up, check_idx, args.seed))
                   - float(exact_loss(dn, check_idx, args.seed))) / (2 * h)
             bias.append({"point": name, "direction": "gradient" if j == 0 else "random",
@@ -232,21 +232,22 @@ def main(argv=None):
     import cma
 
     budget = args.steps * env_per_step
-    es = cma.CMAEvolutionStrategy(tu.flatten(u0), 0.2, {"popsize": 6 if not quick else 4,
+    es = cma.CMAEvolutionStrategy(tu.flatten(u0, tu.PAPER_FIELDS), 0.2, {"popsize": 6 if not quick else 4,
                                                          "seed": args.seed + 1, "verbose": -9})
     cma_history, used, gen = [], 0, 0
     while used < budget:
         xs = es.ask()
         idx = jnp.arange(gen * args.batch, (gen + 1) * args.batch) if not quick else \
             jnp.arange(args.batch)
-        fs = [float(exact_loss(tu.unflatten(jnp.asarray(x, jnp.float32)), idx, args.seed)) for x in xs]
+        fs = [float(exact_loss(tu.unflatten(jnp.asarray(x, jnp.float32), tu.PAPER_FIELDS, u0), idx,
+                               args.seed)) for x in xs]
         fs = [f if math.isfinite(f) else 1e6 for f in fs]
         es.tell(xs, fs)
         used += len(xs) * env_per_step
         gen += 1
         cma_history.append({"env_steps": used, "best_loss": float(min(fs)),
                             "mean_loss": float(np.mean(fs))})
-    cma_best = tu.unflatten(jnp.asarray(es.result.xbest, jnp.float32))
+    cma_best = tu.unflatten(jnp.asarray(es.result.xbest, jnp.float32), tu.PAPER_FIELDS, u0)
     monitor = jnp.arange(20_000, 20_000 + (2 if quick else 16))
     monitor_losses = {
         "paper_init": float(exact_loss(u0, monitor, args.seed)),

@@ -19,14 +19,34 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_reparametrisation_holds_the_constraints(key):
     base = paper_controller("proposed")
     for k in jax.random.split(key, 20):
-        v = 5.0 * jax.random.normal(k, (6,))
-        c = tu.to_controller(tu.unflatten(v), base)
+        v = 5.0 * jax.random.normal(k, (11,))
+        c = tu.to_controller(tu.unflatten(v), base, tu.TUNABLE)
         assert bool(jnp.all(c.gains < 0)) and float(c.eta_threshold) > 0
         assert 0 < float(c.alpha) <= 1
+        sw = c.switching
+        assert 0 < float(sw.release_ratio) <= 1
+        assert all(float(getattr(sw, f)) > 0 for f in ("indicator_time_constant", "blend_width",
+                                                        "friction_gain", "demand_gain"))
     back = tu.to_controller(tu.from_controller(base), base)
     np.testing.assert_allclose(back.gains, base.gains, rtol=1e-12)
     assert float(back.eta_threshold) == pytest.approx(0.1)
     assert float(back.alpha) == pytest.approx(0.99)  # α = 1 enters as 0.99 (documented)
+
+
+def test_untuned_fields_keep_the_base_and_get_zero_gradient():
+    base = paper_controller("proposed")
+    u = tu.from_controller(base)
+    c = tu.to_controller(u, base, ("eta_threshold",))
+    np.testing.assert_array_equal(c.gains, base.gains)
+    assert c.switching == base.switching and c.alpha == base.alpha
+    v = tu.flatten(u, ("blend_width", "gains"))
+    assert v.shape == (5,)  # gains (4) then the blend width, in Unconstrained order
+    back = tu.unflatten(v, ("blend_width", "gains"), u)
+    np.testing.assert_array_equal(tu.flatten(back), tu.flatten(u))
+    with pytest.raises(ValueError, match="unknown tunable field"):
+        tu.check_fields(("gains", "kp"))
+    with pytest.raises(ValueError, match="expected 5 values"):
+        tu.unflatten(np.zeros(6), ("blend_width", "gains"))
 
 
 def test_nan_gradient_skips_the_update():

@@ -229,11 +229,15 @@ def sample_surface(p: SampleParams):
 
 
 def run_sample(index, seed: int, dist: Distributions, nominal: RobotParams, controllers,
-               plant: str = "longitudinal", scenario: str = "random", duration: float = 8.0):
-    """Sample ``index`` under every controller: ``(SampleParams, Summary with a (C,) axis)``.
+               plant: str = "longitudinal", scenario: str = "random", duration: float = 8.0,
+               evaluate=None):
+    """Sample ``index`` under every controller: ``(SampleParams, outcome with a (C,) axis)``.
 
     ``controllers`` is a ``ControllerParams`` pytree stacked along a leading controller axis.
+    ``evaluate`` (default :func:`twipjax.sim.simulate_summary`) reduces one run; it is called as
+    ``evaluate(plant, init, reference, steps, robot, surface, controller, sensors, key)``.
     """
+    evaluate = sim.simulate_summary if evaluate is None else evaluate
     key = jax.random.fold_in(jax.random.PRNGKey(seed), index)
     k_params, k_sensors, k_noise = jax.random.split(key, 3)
     p = sample_params(k_params, dist, scenario)
@@ -256,17 +260,16 @@ def run_sample(index, seed: int, dist: Distributions, nominal: RobotParams, cont
     steps = int(round(duration / float(np.asarray(controllers.dt).reshape(-1)[0])))
 
     def one(ctrl: ControllerParams):
-        return sim.simulate_summary(plant, init, reference, steps, robot, surface, ctrl, sensors,
-                                    k_noise)
+        return evaluate(plant, init, reference, steps, robot, surface, ctrl, sensors, k_noise)
 
     return p, jax.vmap(one)(controllers)
 
 
 def run_chunk(indices, seed, dist, nominal, controllers, plant="longitudinal", scenario="random",
-              duration=8.0):
+              duration=8.0, evaluate=None):
     """:func:`run_sample` vmapped over an index array (shard it to spread over devices)."""
     return jax.vmap(lambda i: run_sample(i, seed, dist, nominal, controllers, plant, scenario,
-                                         duration))(indices)
+                                         duration, evaluate))(indices)
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:

@@ -2,19 +2,26 @@
 
 Parameters (:class:`Unconstrained`) are mapped so that every constraint holds by construction:
 ``gains = −exp(z)`` (all four < 0), ``η* = exp(w)`` (> 0) and ``α = exp(−softplus(b))`` (in
-(0, 1], reaching 1 as b → −∞). No clipping is ever applied after an update. The yaw gains are not
-tuned: the training plant is the longitudinal model, which has no yaw.
+(0, 1], reaching 1 as b → −∞); for the switch variants (:class:`~twipjax.control.controller.
+SwitchingParams`) ``ρ_off = exp(−softplus(b))`` and ``τ_ζ``, ``w``, ``k_μ``, ``k_a`` = ``exp(z)``.
+No clipping is ever applied after an update. Which of them are tuned is a static tuple of
+:data:`TUNABLE` names (``fields``); the others keep ``base``'s values, and their gradients are
+exactly zero. The yaw gains are not tuned: the training plant is the longitudinal model, which
+has no yaw.
 
 Loss (:func:`batch_loss`), the mean over a batch of sampled examples (the Monte-Carlo
 distributions of :mod:`twipjax.optimize.monte_carlo`) of per-period averages over the horizon::
 
     w_pitch θ² + w_track (V − V_ref)² + w_slip s̄² + w_effort (τ/τ_max)² + w_fall softplus((|θ| − θ_0)/δ)²
+        + w_chatter ((τ_k − τ_{k−1}) / τ_max)²
 
-with s̄ the mean wheel slip (m/s), τ the total torque and the fall barrier θ_0 = 40°, δ = 2°,
+with s̄ the mean wheel slip (m/s), τ the total torque (τ_max: both motors' limit, so each ratio
+is at most 1), the chattering term the period-to-period torque jump, and the fall barrier
+θ_0 = 40°, δ = 2°,
 which grows steeply as |θ| approaches the 50° cut-off; a fall freezes the plant at > 50°, so a
 fallen example keeps paying the barrier for the rest of the horizon. Default weights
 (:class:`LossWeights`) make the terms comparable for a good controller: 1/rad², 1 s²/m²,
-1 s²/m², 0.01 and 0.1.
+1 s²/m², 0.01, 0.1 and 0 (the chattering term is off unless asked for).
 
 It is computed on the smooth model: the limiter at temperature ``T`` (annealed by the caller) and
 the stick/slip friction at ``friction_temperature``. Long unstable rollouts explode gradients;
@@ -48,6 +55,20 @@ class Unconstrained(NamedTuple):
     log_neg_gains: Any  # (4,) z, gains = −exp(z)
     log_eta: Any  # () w, η* = exp(w)
     alpha_raw: Any  # () b, α = exp(−softplus(b))
+    release_raw: Any = 0.0  # () b, ρ_off = exp(−softplus(b))
+    log_indicator_tau: Any = 0.0  # () z, τ_ζ = exp(z) s
+    log_blend_width: Any = 0.0  # () z, w = exp(z)
+    log_friction_gain: Any = 0.0  # () z, k_μ = exp(z)
+    log_demand_gain: Any = 0.0  # () z, k_a = exp(z)
+
+
+TUNABLE = ("gains", "eta_threshold", "alpha", "release_ratio", "indicator_time_constant",
+           "blend_width", "friction_gain", "demand_gain")
+"""Names accepted in ``fields``."""
+PAPER_FIELDS = ("gains", "eta_threshold", "alpha")
+"""What the default tuning run tunes."""
+FLOOR = 1e-4
+"""Where a zero-valued positive field enters the exp map (its log would be −inf)."""
 
 
 class LossWeights(NamedTuple):
@@ -56,35 +77,80 @@ class LossWeights(NamedTuple):
     slip: float = 1.0
     effort: float = 0.01
     fall: float = 0.1
+    chatter: float = 0.0
 
 
-def to_controller(u: Unconstrained, base: ControllerParams) -> ControllerParams:
-    """The controller for these unconstrained parameters (the rest from ``base``)."""
-    return base._replace(gains=-jnp.exp(u.log_neg_gains), eta_threshold=jnp.exp(u.log_eta),
-                         alpha=jnp.exp(-jax.nn.softplus(u.alpha_raw)))
+def check_fields(fields) -> tuple:
+    """``fields`` as a tuple, or ``ValueError`` for an unknown or repeated name."""
+    fields = tuple(fields)
+    for f in fields:
+        if f not in TUNABLE:
+            raise ValueError(f"unknown tunable field {f!r}; expected some of {TUNABLE}")
+    if len(set(fields)) != len(fields) or not fields:
+        raise ValueError(f"fields: need distinct names, at least one, got {fields}")
+    return fields
+
+
+def _unit_ratio(raw):
+    return jnp.exp(-jax.nn.softplus(raw))
+
+
+def to_controller(u: Unconstrained, base: ControllerParams,
+                  fields: tuple = PAPER_FIELDS) -> ControllerParams:
+    """The controller for these unconstrained parameters; fields not named keep ``base``'s."""
+    values = {
+        "gains": lambda: -jnp.exp(u.log_neg_gains),
+        "eta_threshold": lambda: jnp.exp(u.log_eta),
+        "alpha": lambda: _unit_ratio(u.alpha_raw),
+    }
+    switch = {
+        "release_ratio": lambda: _unit_ratio(u.release_raw),
+        "indicator_time_constant": lambda: jnp.exp(u.log_indicator_tau),
+        "blend_width": lambda: jnp.exp(u.log_blend_width),
+        "friction_gain": lambda: jnp.exp(u.log_friction_gain),
+        "demand_gain": lambda: jnp.exp(u.log_demand_gain),
+    }
+    top = {f: values[f]() for f in fields if f in values}
+    sw = {f: switch[f]() for f in fields if f in switch}
+    return base._replace(**top, switching=base.switching._replace(**sw))
+
+
+def _ratio_raw(value, cap):
+    sp = -np.log(min(float(value), cap))  # softplus(b) = −log ρ
+    return jnp.asarray(np.log(np.expm1(sp)), dtype=float)
+
+
+def _log(value):
+    return jnp.log(jnp.maximum(jnp.asarray(value, dtype=float), FLOOR))
 
 
 def from_controller(params: ControllerParams, alpha_cap: float = 0.99) -> Unconstrained:
-    """Inverse of :func:`to_controller`. α = 1 enters as ``alpha_cap`` = 0.99: the map's slope
-    vanishes as α -> 1, so a start at 1 - 1e-4 would barely move."""
-    alpha = min(float(params.alpha), alpha_cap)
-    sp = -np.log(alpha)  # softplus(b) = −log α
+    """Inverse of :func:`to_controller`. α = 1 enters as ``alpha_cap`` = 0.99 (ρ_off = 1 too): the
+    map's slope vanishes as α -> 1, so a start at 1 - 1e-4 would barely move. Zero-valued positive
+    switch fields enter as :data:`FLOOR`."""
+    sw = params.switching
     return Unconstrained(
         log_neg_gains=jnp.log(-jnp.asarray(params.gains, dtype=float)),
         log_eta=jnp.log(jnp.asarray(params.eta_threshold, dtype=float)),
-        alpha_raw=jnp.asarray(np.log(np.expm1(sp)), dtype=float),
+        alpha_raw=_ratio_raw(params.alpha, alpha_cap),
+        release_raw=_ratio_raw(sw.release_ratio, alpha_cap),
+        log_indicator_tau=_log(sw.indicator_time_constant),
+        log_blend_width=_log(sw.blend_width),
+        log_friction_gain=_log(sw.friction_gain),
+        log_demand_gain=_log(sw.demand_gain),
     )
 
 
 def example_loss(index, u: Unconstrained, base: ControllerParams, seed, dist: mc.Distributions,
                  nominal: RobotParams, steps: int, horizon, temperature, friction_temperature,
-                 weights: LossWeights = LossWeights(), scenario: str = "random"):
+                 weights: LossWeights = LossWeights(), scenario: str = "random",
+                 fields: tuple = PAPER_FIELDS):
     """Loss of one sampled example (see the module docstring); ``index`` picks the sample."""
     key = jax.random.fold_in(jax.random.PRNGKey(seed), index)
     k_params, k_sensors, k_noise = jax.random.split(key, 3)
     p = mc.sample_params(k_params, dist, scenario)
     robot = mc.perturbed_robot(p, nominal)
-    ctrl = to_controller(u, base)._replace(temperature=temperature)
+    ctrl = to_controller(u, base, fields)._replace(temperature=temperature)
     init = longitudinal.rolling_state(robot, pitch=p.initial_pitch, v=p.v_initial)
 
     def reference(t):
@@ -94,38 +160,61 @@ def example_loss(index, u: Unconstrained, base: ControllerParams, seed, dist: mc
     width = jnp.radians(FALL_BARRIER_WIDTH_DEG)
 
     def reduce(acc, row, k, was_stopped, bad):
-        on = (k < horizon).astype(acc.dtype)
+        total, tau_prev = acc
+        on = (k < horizon).astype(total.dtype)
         slip = jnp.mean(row.slip)
         barrier = jax.nn.softplus((jnp.abs(row.pitch) - theta0) / width) ** 2
+        scale = 2 * nominal.torque_max
         term = (weights.pitch * row.pitch**2 + weights.tracking * (row.v - row.v_ref) ** 2
                 + weights.slip * slip**2
-                + weights.effort * (row.info.tau / (2 * nominal.torque_max)) ** 2
-                + weights.fall * barrier)
-        return acc + on * term
+                + weights.effort * (row.info.tau / scale) ** 2
+                + weights.fall * barrier
+                + weights.chatter * ((row.info.tau - tau_prev) / scale) ** 2)
+        return total + on * term, row.info.tau
 
-    total = sim.simulate_reduce(
+    total, _ = sim.simulate_reduce(
         "longitudinal", init, reference, steps, robot, mc.sample_surface(p), ctrl, reduce,
-        jnp.zeros(()), mc.sample_sensors(p, k_sensors), k_noise,
+        (jnp.zeros(()), jnp.zeros(())), mc.sample_sensors(p, k_sensors), k_noise,
         ContactSmoothing(friction=friction_temperature))
     return total / jnp.maximum(jnp.minimum(horizon, steps), 1)
 
 
 def batch_loss(u, indices, base, seed, dist, nominal, steps, horizon, temperature,
-               friction_temperature, weights=LossWeights(), scenario="random"):
+               friction_temperature, weights=LossWeights(), scenario="random",
+               fields=PAPER_FIELDS):
     """Mean :func:`example_loss` over an index batch (vmapped)."""
     losses = jax.vmap(lambda i: example_loss(i, u, base, seed, dist, nominal, steps, horizon,
                                              temperature, friction_temperature, weights,
-                                             scenario))(indices)
+                                             scenario, fields))(indices)
     return jnp.mean(losses)
 
 
-def flatten(u: Unconstrained) -> np.ndarray:
-    return np.concatenate([np.ravel(np.asarray(x, dtype=float)) for x in u])
+SLOTS = dict(zip(TUNABLE, Unconstrained._fields))
+"""The :class:`Unconstrained` slot of each tunable field."""
 
 
-def unflatten(v) -> Unconstrained:
+def flatten(u: Unconstrained, fields: tuple | None = None) -> np.ndarray:
+    """The slots of ``fields`` (default: all) as one vector, in :class:`Unconstrained` order."""
+    names = Unconstrained._fields if fields is None else [SLOTS[f] for f in TUNABLE if f in fields]
+    return np.concatenate([np.ravel(np.asarray(getattr(u, n), dtype=float)) for n in names])
+
+
+def unflatten(v, fields: tuple | None = None, template: Unconstrained | None = None
+              ) -> Unconstrained:
+    """Inverse of :func:`flatten`; slots not in ``fields`` come from ``template`` (default 0)."""
     v = jnp.asarray(v)
-    return Unconstrained(v[:4], v[4], v[5])
+    names = Unconstrained._fields if fields is None else [SLOTS[f] for f in TUNABLE if f in fields]
+    out = {n: jnp.zeros(4 if n == "log_neg_gains" else ()) for n in Unconstrained._fields}
+    if template is not None:
+        out.update(template._asdict())
+    i = 0
+    for n in names:
+        size = 4 if n == "log_neg_gains" else 1
+        out[n] = v[i:i + size] if size == 4 else v[i]
+        i += size
+    if i != v.shape[0]:
+        raise ValueError(f"unflatten: expected {i} values for {names}, got {v.shape[0]}")
+    return Unconstrained(**out)
 
 
 def safe_update(optimizer, loss, grads, opt_state, params):

@@ -1,0 +1,166 @@
+"""Worst-case surfaces: a gradient adversary over the ice patch (start, length, μ_k).
+
+One ice patch under both wheels (or one wheel), inside a box of layouts and frictions
+(:class:`SurfaceBox`; ``μ_s = μ_k / mu_k_ratio``, the paper's ice has ratio 0.5). The adversary
+ascends a smooth *fall objective* of the closed loop with respect to the patch itself: an
+unconstrained ``z`` (3,) maps into the box through a logistic, so every iterate is a valid
+surface. The objective is the soft maximum of the pitch over the horizon,
+``δ log mean_k exp(|θ_k| / δ)`` (rad, δ = 1°) over the periods after ``IGNORE_START_S`` (the
+start-up lean from rest is the same on every surface): it tracks the peak lean, which is what a fall
+needs, and has a gradient long before the robot falls (a fall freezes the plant beyond 50°, so
+the objective saturates there). It is evaluated on
+the smooth model: the limiter at ``temperature``, the stick/slip friction at
+``friction_temperature`` and the patch edges as logistic ramps of ``terrain_temperature`` metres.
+A candidate counts only when the *exact* simulation (every temperature 0) of the same surface
+falls (:func:`exact_summary`).
+
+Scenarios are the paper's reference profiles (§4): ``acceleration`` (from rest, V_ref 1 → 2 m/s
+at 3 s), ``deceleration`` (1 m/s, V_ref 1 → 0 at 3 s) and ``solo_wheel`` (the acceleration
+profile, the ice under the left wheel only; full model only).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from twipjax import sim
+from twipjax.control.controller import ControllerParams, Reference
+from twipjax.dynamics import full, longitudinal
+from twipjax.dynamics.friction import ContactSmoothing
+from twipjax.dynamics.params import RobotParams
+from twipjax.dynamics.surface import FLOOR, Patch, make_surface
+
+SCENARIOS = {  # (v_initial, v_ref before, v_ref after, t_step s, lane)
+    "acceleration": (0.0, 1.0, 2.0, 3.0, "both"),
+    "deceleration": (1.0, 1.0, 0.0, 3.0, "both"),
+    "solo_wheel": (0.0, 1.0, 2.0, 3.0, "left"),
+}
+SOFTMAX_WIDTH_DEG = 1.0
+IGNORE_START_S = 1.0
+
+
+class SurfaceBox(NamedTuple):
+    """Where the adversary may put the patch (each a (low, high) range)."""
+
+    patch_start: tuple = (0.3, 4.0)  # m
+    patch_length: tuple = (0.3, 6.0)  # m
+    mu_k: tuple = (0.12, 0.6)
+    mu_k_ratio: float = 0.5  # μ_k / μ_s
+
+
+class SurfaceParams(NamedTuple):
+    patch_start: Any  # () m
+    patch_length: Any  # () m
+    mu_k: Any  # ()
+
+
+def check_box(box: SurfaceBox) -> SurfaceBox:
+    """``ValueError`` naming the field for an empty or unphysical box."""
+    for name in ("patch_start", "patch_length", "mu_k"):
+        lo, hi = getattr(box, name)
+        if not (math.isfinite(lo) and math.isfinite(hi)) or not lo < hi:
+            raise ValueError(f"surface box field {name!r}: need finite low < high, got {lo}, {hi}")
+    if box.patch_length[0] <= 0:
+        raise ValueError("surface box field 'patch_length': lengths must be > 0")
+    if box.mu_k[0] < 0:
+        raise ValueError(f"surface box field 'mu_k': μ must be >= 0, got {box.mu_k}")
+    if not 0 < box.mu_k_ratio <= 1:
+        raise ValueError("surface box field 'mu_k_ratio': need 0 < μ_k / μ_s <= 1")
+    return box
+
+
+def check_scenario(name: str) -> str:
+    if name not in SCENARIOS:
+        raise ValueError(f"unknown scenario {name!r}; expected one of {list(SCENARIOS)}")
+    return name
+
+
+def to_params(z, box: SurfaceBox) -> SurfaceParams:
+    """Unconstrained ``z`` (3,) -> a surface inside the box (logistic per coordinate)."""
+    s = jax.nn.sigmoid(z)
+    lo = jnp.array([box.patch_start[0], box.patch_length[0], box.mu_k[0]])
+    hi = jnp.array([box.patch_start[1], box.patch_length[1], box.mu_k[1]])
+    v = lo + s * (hi - lo)
+    return SurfaceParams(v[0], v[1], v[2])
+
+
+def from_params(p: SurfaceParams, box: SurfaceBox):
+    lo = jnp.array([box.patch_start[0], box.patch_length[0], box.mu_k[0]])
+    hi = jnp.array([box.patch_start[1], box.patch_length[1], box.mu_k[1]])
+    u = (jnp.stack([p.patch_start, p.patch_length, p.mu_k]) - lo) / (hi - lo)
+    u = jnp.clip(u, 1e-6, 1 - 1e-6)
+    return jnp.log(u) - jnp.log1p(-u)
+
+
+_TEMPLATE = make_surface([Patch(1.0, 2.0, 0.2, 0.1)], floor=FLOOR)
+
+
+def surface_of(p: SurfaceParams, box: SurfaceBox, lane: str = "both"):
+    """The :class:`~twipjax.dynamics.surface.Surface` of one patch (floor elsewhere)."""
+    t = _TEMPLATE
+    y_min = 0.0 if lane == "left" else -1.0e6
+    return t._replace(
+        patch_x_start=t.patch_x_start.at[0].set(p.patch_start),
+        patch_x_end=t.patch_x_end.at[0].set(p.patch_start + p.patch_length),
+        patch_y_min=t.patch_y_min.at[0].set(y_min),
+        patch_mu_s=t.patch_mu_s.at[0].set(p.mu_k / box.mu_k_ratio),
+        patch_mu_k=t.patch_mu_k.at[0].set(p.mu_k),
+    )
+
+
+def _setup(scenario, robot, plant):
+    v0, v_a, v_b, t_step, lane = SCENARIOS[check_scenario(scenario)]
+    if plant == "longitudinal":
+        if lane != "both":
+            raise ValueError(f"scenario {scenario!r} needs the full plant (ice under one wheel)")
+        init = longitudinal.rolling_state(robot, v=v0)
+    else:
+        init = full.rolling_state(robot, v=v0)
+
+    def reference(t):
+        return Reference(jnp.where(t < t_step, v_a, v_b), jnp.zeros_like(t))
+
+    return init, reference, lane
+
+
+def fall_objective(z, box: SurfaceBox, scenario: str, controller: ControllerParams,
+                   robot: RobotParams, steps: int, temperature=0.01, friction_temperature=0.01,
+                   terrain_temperature=0.05, plant: str = "longitudinal"):
+    """Smooth fall objective of the surface ``to_params(z, box)`` (module docstring); ascend it."""
+    init, reference, lane = _setup(scenario, robot, plant)
+    surface = surface_of(to_params(z, box), box, lane)
+    width = math.radians(SOFTMAX_WIDTH_DEG)
+    ctrl = controller._replace(temperature=temperature)
+
+    def reduce(acc, row, k, was_stopped, bad):  # running log-sum-exp, stable
+        peak, total = acc
+        x = jnp.where(row.t > IGNORE_START_S, jnp.abs(row.pitch) / width, 0.0)
+        new_peak = jnp.maximum(peak, x)
+        return new_peak, total * jnp.exp(peak - new_peak) + jnp.exp(x - new_peak)
+
+    peak, total = sim.simulate_reduce(
+        plant, init, reference, steps, robot, surface, ctrl, reduce,
+        (jnp.zeros(()), jnp.zeros(())),
+        smoothing=ContactSmoothing(friction=friction_temperature, terrain=terrain_temperature))
+    return width * (peak + jnp.log(total / steps))
+
+
+def exact_summary(p: SurfaceParams, box: SurfaceBox, scenario: str, controller: ControllerParams,
+                  robot: RobotParams, steps: int, plant: str = "longitudinal") -> sim.Summary:
+    """The exact closed loop (all temperatures 0) on the surface ``p``."""
+    init, reference, lane = _setup(scenario, robot, plant)
+    return sim.simulate_summary(plant, init, reference, steps, robot, surface_of(p, box, lane),
+                                controller._replace(temperature=0.0))
+
+
+def sample_box(key, box: SurfaceBox) -> SurfaceParams:
+    """A surface drawn uniformly from the box (the random-search baseline)."""
+    u = jax.random.uniform(key, (3,))
+    lo = jnp.array([box.patch_start[0], box.patch_length[0], box.mu_k[0]])
+    hi = jnp.array([box.patch_start[1], box.patch_length[1], box.mu_k[1]])
+    v = lo + u * (hi - lo)
+    return SurfaceParams(v[0], v[1], v[2])
