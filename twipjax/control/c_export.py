@@ -45,6 +45,7 @@ def c_header(config: FrozenConfig) -> str:
         "TWIP_MAX_STEP": config.max_wheel_speed * config.dt,
         "TWIP_FALL_ANGLE": math.radians(config.fall_angle_deg),
         "TWIP_BETA_INDICATOR": config.dt / (sw["indicator_time_constant"] + config.dt),
+        "TWIP_INDICATOR_FILTERED": 1.0 if sw["indicator_time_constant"] > 0 else 0.0,
         "TWIP_BETA_FRICTION": config.dt / (sw["friction_time_constant"] + config.dt),
         "TWIP_WEIGHT": m_t * rob["g"],
         "TWIP_DEMAND_NORM": (m_t * rob["r"] ** 2 + 2.0 * rob["J_wheel"]) * rob["wheel_acc_max"],
@@ -177,7 +178,8 @@ static inline void twip_step(twip_state *s, const twip_inputs *in, twip_outputs 
     tau_max = (TWIP_MTT_K + TWIP_R) * force + TWIP_MTT_K * pendulum;           /* eq. (12) */
 
     /* the switch: filtered indicator, adaptive threshold, hysteresis, blend */
-    indicator = s->indicator + TWIP_BETA_INDICATOR * ((eta[0] > eta[1] ? eta[0] : eta[1]) - s->indicator);
+    indicator = eta[0] > eta[1] ? eta[0] : eta[1];
+    if (TWIP_INDICATOR_FILTERED > 0.0) indicator = s->indicator + TWIP_BETA_INDICATOR * (indicator - s->indicator);
     friction = s->friction + TWIP_BETA_FRICTION * (fabs(force) / TWIP_WEIGHT - s->friction);
     demand = fabs(u_vel_cmd) / TWIP_DEMAND_NORM;
     threshold = TWIP_ETA_THRESHOLD + TWIP_FRICTION_GAIN * friction + TWIP_DEMAND_GAIN * demand;

@@ -401,7 +401,9 @@ def controller_step(state: ControllerState, measurement: Measurement, reference:
     # The switch (module docstring): filtered indicator, adaptive threshold, hysteresis, blend.
     sw = params.switching
     beta_ind = dt / (sw.indicator_time_constant + dt)
-    indicator = state.indicator + beta_ind * (jnp.max(eta) - state.indicator)
+    max_eta = jnp.max(eta)
+    indicator = jnp.where(sw.indicator_time_constant > 0,  # exactly max η without a filter
+                          state.indicator + beta_ind * (max_eta - state.indicator), max_eta)
     beta_mu = dt / (sw.friction_time_constant + dt)
     friction_estimate = state.friction_estimate + beta_mu * (
         est.friction_in_use(force, model) - state.friction_estimate)

@@ -400,7 +400,10 @@ class FrozenController:
         tau_max = (self._k + r) * force + self._k * pendulum  # eq. (12)
 
         sw = c.switching
-        indicator = self._indicator + self._beta_ind * (max(eta) - self._indicator)
+        if sw["indicator_time_constant"] > 0:
+            indicator = self._indicator + self._beta_ind * (max(eta) - self._indicator)
+        else:
+            indicator = max(eta)
         mu = self._mu + self._beta_mu * (abs(force) / self._weight - self._mu)
         demand = abs(u_vel_cmd) / self._demand_norm
         threshold = c.eta_threshold + sw["friction_gain"] * mu + sw["demand_gain"] * demand
