@@ -24,7 +24,6 @@ import jax
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-import _switch_study as st  # noqa: E402
 from chattering import main as study_main  # noqa: E402
 
 MUS = tuple(np.round(np.arange(0.02, 0.31, 0.02), 3))
@@ -70,7 +69,7 @@ def plot_mu(path, out):
 
     fig, axes = plt.subplots(1, len(out), figsize=(5.5 * len(out), 3.2), squeeze=False)
     for a, (scenario, per) in zip(axes[0], out.items()):
-        for j, (n, fell) in enumerate(per.items()):
+        for j, fell in enumerate(per.values()):
             mus = [float(m) for m in fell]
             a.scatter(mus, [j] * len(mus), c=["tab:red" if f else "tab:green" for f in fell.values()],
                       s=40)

@@ -149,17 +149,21 @@ def adversary_run(name, scenario, robot, box, args, steps_sim):
     p = jax.tree.map(np.asarray, params)
     falls = np.nonzero(o.fell)[0]
     worst = []
-    order = np.argsort(-o.max_abs_pitch)[:3]
-    for i in (falls[:3] if falls.size else order):
+    objective = np.concatenate(values)  # rank by the smooth objective (the peak lean after 1 s)
+    order = np.argsort(-objective)[:3]
+    for i in (falls[np.argsort(-objective[falls])][:3] if falls.size else order):
         worst.append({"patch_start_m": float(p.patch_start[i]), "patch_length_m": float(p.patch_length[i]),
                       "mu_k": float(p.mu_k[i]), "fell_longitudinal": bool(o.fell[i]),
+                      "objective_deg": float(np.degrees(objective[i])),
                       "max_abs_pitch_deg": float(np.degrees(o.max_abs_pitch[i]))})
     rp = jax.tree.map(np.asarray, rand_params)
     rfalls = np.nonzero(r.fell[:budget])[0]
     return {
         "adversary": {"rollouts": int(budget), "gradient_wall_time_s": t_grad,
-                      "falls": int(o.fell.sum()), "first_fall_at_rollout": int(falls[0]) if falls.size else None,
-                      "objective_first": float(values[0].mean()), "objective_last": float(values[-1].mean()),
+                      "falls": int(o.fell.sum()),
+                      "first_fall_at_rollout": int(falls[0]) if falls.size else None,
+                      "objective_first": float(values[0].mean()),
+                      "objective_last": float(values[-1].mean()),
                       "min_mu_k_visited": float(p.mu_k.min()), "worst": worst},
         "random_same_rollouts": {"rollouts": int(budget), "falls": int(r.fell[:budget].sum()),
                                  "min_mu_k_fell": float(rp.mu_k[rfalls].min()) if rfalls.size else None},

@@ -246,3 +246,27 @@ def test_metrics_of_the_limiter_extremes():
     assert float(m.switchings_per_s[1]) == pytest.approx(0.5)  # one switch in 2 s
     assert float(m.limiting_episode_s[1]) == pytest.approx(2.0)
     assert 0 < float(m.pitch_oscillation_rms[1]) < math.radians(5)
+
+
+@pytest.mark.slow
+def test_chattering_study_quick_run_and_resume(tmp_path):
+    import json
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    cmd = [sys.executable, str(root / "experiments" / "chattering.py"), "--quick", "--variants",
+           "plain,hysteresis", "--samples", "8", "--out", str(tmp_path)]
+    subprocess.run(cmd, check=True, capture_output=True, text=True)
+    doc = json.loads((tmp_path / "results.json").read_text())
+    assert doc["schema"] == "twipjax.switch_study" and doc["config"]["variants"] == ["plain", "hysteresis"]
+    rows = doc["monte_carlo"]["acceleration"]
+    assert set(rows) == {"plain (untuned)", "plain (tuned)", "hysteresis (untuned)",
+                         "hysteresis (tuned)"}
+    assert all(0 <= r["survival_rate"] <= 1 for r in rows.values())
+    frozen = FrozenController.load(tmp_path / "variants" / "hysteresis_frozen_controller.json")
+    assert 0 < frozen.config.switching["release_ratio"] < 1  # tuned, and still a hysteresis
+    for name in ("traces.png", "metrics.png", "table.md"):
+        assert (tmp_path / name).stat().st_size > 0
+    again = subprocess.run(cmd, check=True, capture_output=True, text=True)
+    assert "hysteresis: already tuned (resume)" in again.stdout

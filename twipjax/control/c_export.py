@@ -179,7 +179,8 @@ static inline void twip_step(twip_state *s, const twip_inputs *in, twip_outputs 
 
     /* the switch: filtered indicator, adaptive threshold, hysteresis, blend */
     indicator = eta[0] > eta[1] ? eta[0] : eta[1];
-    if (TWIP_INDICATOR_FILTERED > 0.0) indicator = s->indicator + TWIP_BETA_INDICATOR * (indicator - s->indicator);
+    if (TWIP_INDICATOR_FILTERED > 0.0)
+        indicator = s->indicator + TWIP_BETA_INDICATOR * (indicator - s->indicator);
     friction = s->friction + TWIP_BETA_FRICTION * (fabs(force) / TWIP_WEIGHT - s->friction);
     demand = fabs(u_vel_cmd) / TWIP_DEMAND_NORM;
     threshold = TWIP_ETA_THRESHOLD + TWIP_FRICTION_GAIN * friction + TWIP_DEMAND_GAIN * demand;
