@@ -1,6 +1,11 @@
 """Benchmarks: closed-loop throughput, gradient cost and controller latency, in one process.
 
-    python experiments/benchmark.py --out DIR [--quick] [--tune-summary results/tune/summary.json]
+    python experiments/benchmark.py --out DIR [--quick] [--host-devices N] [--unroll U]
+
+``--host-devices N`` (CPU) splits the host into N XLA devices (``XLA_FLAGS=
+--xla_force_host_platform_device_count=N``, set before JAX is imported) and shards every batch
+over them; XLA:CPU does not spread one elementwise loop over the cores by itself, so on the
+2-core machine N = 2 is what uses both cores. On a GPU the batch is sharded over all devices.
 
 Everything is measured in this one process on this one machine, so the ratios hold on a noisy
 machine. Compile (first call) and steady state (the best of ``--repeats`` later calls) are
@@ -21,9 +26,24 @@ import tempfile
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+
+def _host_devices(argv):
+    """``--host-devices N`` from the command line (it must act before JAX is imported)."""
+    for i, a in enumerate(argv):
+        if a == "--host-devices" and i + 1 < len(argv):
+            return argv[i + 1]
+        if a.startswith("--host-devices="):
+            return a.split("=", 1)[1]
+    return None
+
+
+if __name__ == "__main__" and _host_devices(sys.argv[1:]):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_"
+                               f"device_count={int(_host_devices(sys.argv[1:]))}").strip()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _common import provenance  # noqa: E402
@@ -104,6 +124,10 @@ def closed_loop(plant, batch, steps, ctrl, robot, surface, unroll=1):
         return sim.simulate_summary(plant, init, ref, steps, robot, s, ctrl,
                                     unroll=unroll).max_abs_pitch
 
+    devices = jax.devices()
+    if len(devices) > 1 and batch % len(devices) == 0:  # one shard of the batch per device
+        mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
+        mu = jax.device_put(mu, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch")))
     return jax.jit(jax.vmap(one)), (mu,)
 
 
@@ -118,11 +142,15 @@ def bench_closed_loop(plant, batches, steps, repeats, unroll=1):
         first, best = timed(fn, *args, repeats=repeats)
         flops, nbytes = cost(fn, *args)
         env_steps = b * steps
+        n_dev = len(jax.devices()) if b % len(jax.devices()) == 0 else 1
         # XLA's cost analysis counts a scan body once: per env-step = total / batch
         rows.append({"plant": plant, "batch": b, "steps": steps, "unroll": unroll,
                      "compile_and_first_s": first,
                      "steady_s": best, "env_steps_per_s": env_steps / best,
-                     "flops_per_env_step": flops / b, "bytes_per_env_step": nbytes / b})
+                     "devices": n_dev,
+                     # a sharded program is compiled per device: its cost covers b / devices envs
+                     "flops_per_env_step": flops / (b / n_dev),
+                     "bytes_per_env_step": nbytes / (b / n_dev)})
         print(f"{plant:12s} batch {b:7d} unroll {unroll}: {env_steps / best:.3e} env-steps/s "
               f"(compile+first {first:.1f} s)", flush=True)
     return rows
@@ -150,6 +178,95 @@ def bench_gradient(batch, steps, repeats):
     return {"batch": batch, "steps": steps, "forward_env_steps_per_s": env / f_best,
             "grad_env_steps_per_s": env / g_best, "forward_compile_s": f_first,
             "grad_compile_s": g_first, "grad_over_forward_time": g_best / f_best}
+
+
+def bench_tuning(quick, target_fraction, seed=0):
+    """Wall time and env-steps for gradient tuning and for CMA-ES to reach a fixed exact loss.
+
+    Both tune the paper's fields (gains, η*, α) from the paper's controller on the same training
+    batches (indices ``k·B … (k+1)·B`` at iteration k) of the Monte-Carlo distributions, and are
+    scored after every iteration by the *exact* loss (T = 0) on one fixed monitor batch. The
+    target is ``target_fraction`` × the paper controller's monitor loss. The gradient method runs
+    the smooth loss with tune.py's annealing, Adam (lr 0.05) and global-norm clipping; CMA-ES
+    (``cma``, σ0 0.2, population 6) runs the exact loss and is scored at its distribution mean
+    (``xfavorite``; its best sample is a best on one training batch). Monitor evaluations are
+    not timed and not counted; compile time is excluded (each jitted function is warmed up).
+    """
+    import cma
+    import optax
+    from tune import schedules
+
+    robot = paper_robot()
+    ft = jnp.result_type(float)
+    cast = lambda t: jax.tree.map(lambda x: jnp.asarray(x) if np.asarray(x).dtype.kind in "iub"  # noqa: E731
+                                  else jnp.asarray(x, ft), t)
+    base = cast(paper_controller("proposed"))
+    u0 = cast(tu.from_controller(paper_controller("proposed")))
+    dist = mc.Distributions()
+    batch, horizon = (2, 500) if quick else (16, 3000)
+    max_grad_steps = 4 if quick else 60
+    monitor_idx = jnp.arange(20_000, 20_000 + (2 if quick else 16))
+    fields = tu.PAPER_FIELDS
+
+    def smooth(u, idx, h, t, ft_):
+        return tu.batch_loss(u, idx, base, seed, dist, robot, horizon, h, t, ft_)
+
+    def exact(u, idx):
+        return tu.batch_loss(u, idx, base, seed, dist, robot, horizon, horizon, 0.0, 0.0)
+
+    vg = jax.jit(jax.value_and_grad(smooth))
+    ex = jax.jit(exact)
+    idx0 = jnp.arange(batch)
+    jax.block_until_ready(vg(u0, idx0, horizon, 0.1, 0.02))
+    jax.block_until_ready(ex(u0, idx0))
+    jax.block_until_ready(ex(u0, monitor_idx))
+    start = float(ex(u0, monitor_idx))
+    target = target_fraction * start
+    env_per_eval = batch * horizon
+
+    opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(0.05))
+    u, state, wall, grad_hit, grad_curve = u0, opt.init(u0), 0.0, None, []
+    for k in range(max_grad_steps):
+        t, ft_, h = schedules(k, max_grad_steps, horizon, quick)
+        t0 = time.perf_counter()
+        loss, g = vg(u, jnp.arange(k * batch, (k + 1) * batch), h, t, ft_)
+        u, state, _ = tu.safe_update(opt, loss, g, state, u)
+        jax.block_until_ready(u)
+        wall += time.perf_counter() - t0
+        m = float(ex(u, monitor_idx))
+        grad_curve.append({"env_steps": (k + 1) * env_per_eval, "wall_s": wall, "monitor": m})
+        if grad_hit is None and m <= target:
+            grad_hit = grad_curve[-1]
+            break
+    budget = 3 * max_grad_steps * env_per_eval
+    es = cma.CMAEvolutionStrategy(tu.flatten(u0, fields), 0.2,
+                                  {"popsize": 6, "seed": seed + 1, "verbose": -9})
+    used, wall, gen, cma_hit, cma_curve = 0, 0.0, 0, None, []
+    while used < budget:
+        xs = es.ask()
+        idx = jnp.arange(gen * batch, (gen + 1) * batch)
+        t0 = time.perf_counter()
+        fs = [float(ex(tu.unflatten(jnp.asarray(x, ft), fields, u0), idx)) for x in xs]
+        es.tell(xs, [f if np.isfinite(f) else 1e6 for f in fs])
+        wall += time.perf_counter() - t0
+        used += len(xs) * env_per_eval
+        gen += 1
+        best = tu.unflatten(jnp.asarray(es.result.xfavorite, ft), fields, u0)  # the mean
+        m = float(ex(best, monitor_idx))
+        cma_curve.append({"env_steps": used, "wall_s": wall, "monitor": m})
+        if m <= target:
+            cma_hit = cma_curve[-1]
+            break
+    out = {"target_fraction_of_paper_loss": target_fraction, "paper_monitor_loss": start,
+           "target_loss": target, "batch": batch, "horizon_periods": horizon,
+           "monitor_examples": int(monitor_idx.shape[0]), "gradient_max_steps": max_grad_steps,
+           "cma_es_budget_env_steps": budget,
+           "gradient": {"reached": grad_hit is not None, "at": grad_hit, "curve": grad_curve},
+           "cma_es": {"reached": cma_hit is not None, "at": cma_hit, "curve": cma_curve}}
+    fmt = lambda h: f"{h['env_steps']:.3g} env-steps, {h['wall_s']:.1f} s" if h else "not reached"  # noqa: E731
+    print(f"tuning to {target:.4g} ({target_fraction} x paper {start:.4g}): gradient {fmt(grad_hit)}; "
+          f"CMA-ES {fmt(cma_hit)}", flush=True)
+    return out
 
 
 def bench_native(steps):
@@ -228,6 +345,11 @@ def main(argv=None):
     ap.add_argument("--max-batch", type=int, default=None)
     ap.add_argument("--tune-summary", default=None, help="summary.json of experiments/tune.py")
     ap.add_argument("--unroll", type=int, default=1, help="periods fused per scan iteration")
+    ap.add_argument("--tune-target", type=float, default=0.8,
+                    help="tuning-cost target: this fraction of the paper controller's exact loss")
+    ap.add_argument("--skip-tuning", action="store_true")
+    ap.add_argument("--host-devices", type=int, default=None,
+                    help="CPU: split the host into N XLA devices and shard batches over them")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", bool(args.x64))
     gpu = jax.default_backend() == "gpu"
@@ -256,7 +378,11 @@ def main(argv=None):
             results["mjx"] = bench_closed_loop("mjx", mjx_batches, mjx_steps, args.repeats)
         except Exception as e:  # MJX missing on this machine
             results["mjx"] = {"skipped": f"{type(e).__name__}: {e}"}
-    results["gradient"] = bench_gradient(8 if args.quick else 32, steps, args.repeats)
+    grad_batches = [8] if args.quick else ([32, 1024, 16384] if gpu else [32, 256])
+    results["gradient_batches"] = [bench_gradient(b, steps, args.repeats) for b in grad_batches]
+    results["gradient"] = results["gradient_batches"][0]
+    if not args.skip_tuning:
+        results["tuning_to_fixed_loss"] = bench_tuning(args.quick, args.tune_target)
     results["native_mujoco"] = bench_native(2000 if args.quick else 20000)
     results["frozen_latency"] = bench_latency(20000 if args.quick else 200000)
     if args.tune_summary:

@@ -12,9 +12,11 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_quick_benchmark_writes_its_schema(tmp_path):
     # MJX is benchmarked by the full run; its correctness is covered by tests/test_mjx.py
     subprocess.run([sys.executable, str(ROOT / "experiments" / "benchmark.py"), "--quick",
-                    "--skip-mjx", "--repeats", "1", "--out", str(tmp_path)], check=True,
+                    "--skip-mjx", "--repeats", "1", "--host-devices", "2", "--out", str(tmp_path)], check=True,
                    capture_output=True, text=True)
     doc = json.loads((tmp_path / "benchmark.json").read_text())
+    assert doc["machine"]["devices"] == 2  # --host-devices 2 split the host
+    assert all(r["devices"] == 2 for r in doc["analytic_longitudinal"] if r["batch"] % 2 == 0)
     assert doc["schema"] == "twipjax.benchmark" and doc["version"] == 1
     assert {"cpu", "cores", "gpu", "jax_backend"} <= set(doc["machine"])
     for key in ("analytic_longitudinal", "analytic_full"):
@@ -27,3 +29,11 @@ def test_quick_benchmark_writes_its_schema(tmp_path):
     assert doc["dtype"] == "float32" and "scenario" in doc
     assert set(doc["ratios"]) >= {"analytic_longitudinal_over_native_mujoco",
                                   "grad_over_forward_time_per_env_step"}
+    tuning = doc["tuning_to_fixed_loss"]
+    assert tuning["target_loss"] == pytest.approx(0.8 * tuning["paper_monitor_loss"])
+    for method in ("gradient", "cma_es"):
+        curve = tuning[method]["curve"]
+        assert curve and all(c["env_steps"] > 0 and c["wall_s"] > 0 for c in curve)
+        assert [c["env_steps"] for c in curve] == sorted(c["env_steps"] for c in curve)
+        reached = [c for c in curve if c["monitor"] <= tuning["target_loss"]]
+        assert tuning[method]["reached"] == bool(reached)
