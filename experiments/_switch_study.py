@@ -258,20 +258,26 @@ def plot_traces(path, traj, names, info, title):
     import matplotlib.pyplot as plt
 
     t = np.arange(traj.pitch.shape[1]) * DT
-    fig, ax = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
+    fig = plt.figure(figsize=(10, 9))
+    ax = [fig.add_subplot(3, 1, 1)]
+    ax.append(fig.add_subplot(3, 1, 2))
+    ax.append(fig.add_subplot(3, 1, 3, sharex=ax[0]))
+    engaged = np.nonzero(traj.info.limiter.max(axis=0) >= 0.5)[0]
+    t0 = t[engaged[0]] if engaged.size else 3.0
     for i, n in enumerate(names):
         ax[0].plot(t, np.degrees(traj.pitch[i]), lw=0.9, label=n)
-        ax[1].plot(t, traj.info.limiter[i] + 1.1 * i, lw=0.7, label=n)
+        ax[1].step(t, traj.info.limiter[i] + 1.2 * i, where="post", lw=0.8, label=n)
         ax[2].plot(t, traj.v[i], lw=0.9, label=n)
     ax[2].plot(t, traj.v_ref[0], "k:", label="V_ref")
     ax[0].set(ylabel="pitch (deg)", title=title)
-    ax[1].set(ylabel="limiter gate (offset per variant)")
+    ax[1].set(ylabel="limiter gate (offset 1.2 per variant)", xlim=(t0 - 0.01, t0 + 0.15),
+              xlabel="time (s), zoom on the first 150 ms of limiting: every on/off is visible")
     ax[2].set(ylabel="V (m/s)", xlabel="time (s)")
     for a in ax:
         a.grid(alpha=0.3)
         a.legend(fontsize=7, ncol=3)
     on_ice = traj.mu_k[0].min(axis=1) < 0.3
-    for a in ax:
+    for a in (ax[0], ax[2]):
         a.fill_between(t, 0, 1, where=on_ice, color="tab:cyan", alpha=0.12,
                        transform=a.get_xaxis_transform())
     ax[0].set_xlim(1.5, 5.0)
