@@ -127,11 +127,16 @@ def untuned(name, robot):
     return paper_controller("proposed", model=robot, switching=swm.variant(name).switching)
 
 
-def evaluate_mc(controllers: dict, robot, samples, seed, scenario, chunk=512, duration=8.0):
+IDEAL_SENSORS = {"noise_scale": [0.0, 0.0], "bias_scale": [0.0, 0.0]}
+"""Distribution overrides for the ideal-sensor evaluation (detection delays without noise)."""
+
+
+def evaluate_mc(controllers: dict, robot, samples, seed, scenario, chunk=512, duration=8.0,
+                overrides=None):
     """Exact metrics of every controller on the same held-out samples: {name: {metric: (N,)}}."""
     names = list(controllers)
     ctrls = f32(stack([controllers[n] for n in names]))
-    dist = mc.Distributions()
+    dist = mc.distributions_from_dict(overrides or {})
     run = jax.jit(lambda idx: mc.run_chunk(idx, seed, dist, robot, ctrls, scenario=scenario,
                                            duration=duration,
                                            evaluate=swm.simulate_switching_metrics))

@@ -6,8 +6,9 @@
 Each variant's own parameters (and η*) are tuned with the tuning pipeline (smooth law, chattering
 term on; ``experiments/_switch_study.py``), then frozen. The exact law of every variant, untuned
 and tuned, is then measured on held-out Monte-Carlo surfaces (seed + 1000): the paper's
-acceleration profile over random ice and model/sensor uncertainty, and the random scenario; and
-on the paper's deterministic acceleration scenario (full model, ideal sensors). Metrics: survival,
+acceleration profile over random ice and model/sensor uncertainty, the random scenario, and the
+acceleration samples again with perfect sensors; and on the paper's deterministic acceleration
+scenario (full model, ideal sensors). Metrics: survival,
 switchings per second, band-passed pitch RMS over the limiting episode and detection delay from
 the slip onset (:mod:`twipjax.optimize.switching`). Writes ``DIR/results.json``, ``DIR/table.md``,
 ``DIR/traces.png``, ``DIR/metrics.png`` and one frozen JSON per tuned variant
@@ -43,6 +44,10 @@ def main(argv=None, label="chattering.py", default=DEFAULT, extra=None, descript
     for scenario in ("acceleration", "random"):
         raw[scenario] = st.evaluate_mc(controllers, robot, args.samples, held_out, scenario)
         tables[scenario] = st.table(raw[scenario])
+    # the same acceleration samples with perfect sensors: detection delays without noise
+    raw["acceleration, ideal sensors"] = st.evaluate_mc(controllers, robot, args.samples, held_out,
+                                                        "acceleration", overrides=st.IDEAL_SENSORS)
+    tables["acceleration, ideal sensors"] = st.table(raw["acceleration, ideal sensors"])
     det, traj, info = st.paper_acceleration_runs(
         {f"{n} (tuned)": tuned[n] for n in args.names} | {"plain (paper)": st.untuned("plain", robot)},
         robot, duration=4.0 if args.quick else 8.0)
