@@ -140,7 +140,9 @@ def bench_closed_loop(plant, batches, steps, repeats, unroll=1):
     for b in batches:
         fn, args = closed_loop(plant, b, steps, ctrl, robot, surface, unroll)
         first, best = timed(fn, *args, repeats=repeats)
-        flops, nbytes = cost(fn, *args)
+        # the cost analysis counts a loop body once; an unrolled body (plus its remainder loop)
+        # holds several periods, so per-env-step figures are only reported for unroll 1
+        flops, nbytes = cost(fn, *args) if unroll == 1 else (float("nan"), float("nan"))
         env_steps = b * steps
         n_dev = len(jax.devices()) if b % len(jax.devices()) == 0 else 1
         # XLA's cost analysis counts a scan body once: per env-step = total / batch
@@ -156,7 +158,7 @@ def bench_closed_loop(plant, batches, steps, repeats, unroll=1):
     return rows
 
 
-def bench_gradient(batch, steps, repeats):
+def bench_gradient(batch, steps, repeats, remat=False):
     robot = paper_robot()
     ft = jnp.result_type(float)
     base = jax.tree.map(lambda x: jnp.asarray(x) if np.asarray(x).dtype.kind in "iub"
@@ -166,16 +168,16 @@ def bench_gradient(batch, steps, repeats):
     idx = jnp.arange(batch)
 
     def loss(u):
-        return tu.batch_loss(u, idx, base, 0, dist, robot, steps, steps, 0.05, 0.01)
+        return tu.batch_loss(u, idx, base, 0, dist, robot, steps, steps, 0.05, 0.01, remat=remat)
 
     fwd = jax.jit(loss)
     grad = jax.jit(jax.value_and_grad(loss))
     f_first, f_best = timed(fwd, u, repeats=repeats)
     g_first, g_best = timed(grad, u, repeats=repeats)
     env = batch * steps
-    print(f"gradient: forward {env / f_best:.3e}, value_and_grad {env / g_best:.3e} env-steps/s "
-          f"(ratio {g_best / f_best:.2f})", flush=True)
-    return {"batch": batch, "steps": steps, "forward_env_steps_per_s": env / f_best,
+    print(f"gradient (batch {batch}, remat {remat}): forward {env / f_best:.3e}, value_and_grad "
+          f"{env / g_best:.3e} env-steps/s (ratio {g_best / f_best:.2f})", flush=True)
+    return {"batch": batch, "steps": steps, "remat": remat, "forward_env_steps_per_s": env / f_best,
             "grad_env_steps_per_s": env / g_best, "forward_compile_s": f_first,
             "grad_compile_s": g_first, "grad_over_forward_time": g_best / f_best}
 
@@ -348,6 +350,8 @@ def main(argv=None):
     ap.add_argument("--tune-target", type=float, default=0.8,
                     help="tuning-cost target: this fraction of the paper controller's exact loss")
     ap.add_argument("--skip-tuning", action="store_true")
+    ap.add_argument("--skip-full", action="store_true", help="skip the full-model closed loop")
+    ap.add_argument("--only-gradient", action="store_true", help="only the gradient-cost part")
     ap.add_argument("--host-devices", type=int, default=None,
                     help="CPU: split the host into N XLA devices and shard batches over them")
     args = ap.parse_args(argv)
@@ -369,17 +373,21 @@ def main(argv=None):
                "scenario": "proposed controller, ideal sensors, 1 kHz; ice patch 0.5-3 m with "
                            "mu_k from 0.05 to 0.3 across the batch; V_ref 1 -> 2 m/s at 30 % of "
                            "the horizon", "provenance": provenance()}
+    if args.only_gradient:
+        lon_batches = lon_batches[:1]
+        args.skip_full = args.skip_mjx = args.skip_tuning = True
     results["analytic_longitudinal"] = bench_closed_loop("longitudinal", lon_batches, steps,
                                                          args.repeats, args.unroll)
-    results["analytic_full"] = bench_closed_loop("full", full_batches, steps, args.repeats,
-                                                 args.unroll)
+    results["analytic_full"] = [] if args.skip_full else bench_closed_loop(
+        "full", full_batches, steps, args.repeats, args.unroll)
     if not args.skip_mjx:
         try:
             results["mjx"] = bench_closed_loop("mjx", mjx_batches, mjx_steps, args.repeats)
         except Exception as e:  # MJX missing on this machine
             results["mjx"] = {"skipped": f"{type(e).__name__}: {e}"}
     grad_batches = [8] if args.quick else ([32, 1024, 16384] if gpu else [32, 256])
-    results["gradient_batches"] = [bench_gradient(b, steps, args.repeats) for b in grad_batches]
+    results["gradient_batches"] = [bench_gradient(b, steps, args.repeats, remat)
+                                   for remat in (False, True) for b in grad_batches]
     results["gradient"] = results["gradient_batches"][0]
     if not args.skip_tuning:
         results["tuning_to_fixed_loss"] = bench_tuning(args.quick, args.tune_target)
@@ -394,13 +402,14 @@ def main(argv=None):
             "monitor_exact_loss": t["monitor_exact_loss"],
         }
     best = lambda rows: max(r["env_steps_per_s"] for r in rows) if isinstance(rows, list) else None  # noqa: E731
-    lon, fl = best(results["analytic_longitudinal"]), best(results["analytic_full"])
+    lon = best(results["analytic_longitudinal"])
+    fl = best(results["analytic_full"]) if results["analytic_full"] else None
     mj = best(results.get("mjx")) if not args.skip_mjx else None
     native = results["native_mujoco"].get("mj_step_steps_per_s")
     lat = results["frozen_latency"]
     results["ratios"] = {
         "analytic_longitudinal_over_mjx": (lon / mj) if mj else None,
-        "analytic_full_over_mjx": (fl / mj) if mj else None,
+        "analytic_full_over_mjx": (fl / mj) if mj and fl else None,
         "analytic_longitudinal_over_native_mujoco": (lon / native) if native else None,
         "grad_over_forward_time_per_env_step": results["gradient"]["grad_over_forward_time"],
         "python_over_c_latency": (lat["python_us_per_step"] * 1e3 / lat["c_ns_per_step"])

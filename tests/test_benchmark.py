@@ -12,8 +12,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_quick_benchmark_writes_its_schema(tmp_path):
     # MJX is benchmarked by the full run; its correctness is covered by tests/test_mjx.py
     subprocess.run([sys.executable, str(ROOT / "experiments" / "benchmark.py"), "--quick",
-                    "--skip-mjx", "--repeats", "1", "--host-devices", "2", "--out", str(tmp_path)], check=True,
-                   capture_output=True, text=True)
+                    "--skip-mjx", "--repeats", "1", "--host-devices", "2", "--out", str(tmp_path)],
+                   check=True, capture_output=True, text=True)
     doc = json.loads((tmp_path / "benchmark.json").read_text())
     assert doc["machine"]["devices"] == 2  # --host-devices 2 split the host
     assert all(r["devices"] == 2 for r in doc["analytic_longitudinal"] if r["batch"] % 2 == 0)

@@ -90,3 +90,21 @@ def test_quick_tuning_run_resumes_bit_for_bit(tmp_path):
     cb = json.loads((b / "checkpoint.json").read_text())
     assert ca["step"] == cb["step"] == 6
     assert ca["params"] == cb["params"] and ca["opt_state"] == cb["opt_state"]
+
+
+def test_remat_gives_the_same_loss_and_gradient():
+    base = paper_controller("proposed")
+    u = tu.from_controller(base)
+    idx = jnp.arange(2)
+    dist = tu.mc.Distributions()
+    from twipjax.dynamics.params import paper_robot
+
+    def loss(u, remat):
+        return tu.batch_loss(u, idx, base, 0, dist, paper_robot(), 400, 400, 0.05, 0.01,
+                             remat=remat)
+
+    plain = jax.jit(jax.value_and_grad(lambda u: loss(u, False)))(u)
+    remat = jax.jit(jax.value_and_grad(lambda u: loss(u, True)))(u)
+    np.testing.assert_allclose(remat[0], plain[0], rtol=1e-12)
+    np.testing.assert_allclose(tu.flatten(remat[1]), tu.flatten(plain[1]), rtol=1e-9, atol=1e-14)
+    assert np.any(tu.flatten(plain[1]) != 0)

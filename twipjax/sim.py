@@ -215,6 +215,7 @@ def simulate_reduce(
     substeps: int = 1,
     fall_angle: float = FALL_ANGLE,
     unroll: int = 1,
+    remat: bool = False,
 ):
     """The closed loop for ``steps`` periods, folded into an accumulator (no trajectory kept).
 
@@ -222,7 +223,9 @@ def simulate_reduce(
     ``reduce(acc, row, k, was_stopped, diverged_now) -> acc`` folds each period's
     :class:`Trajectory` row in. Memory does not grow with the horizon. ``unroll`` (static) fuses
     that many periods per loop iteration, which keeps a large batch's state on chip between
-    periods on a GPU.
+    periods on a GPU. ``remat`` (static) wraps each period in ``jax.checkpoint``: reverse mode
+    then stores only the carry per period and recomputes the rest, trading flops for memory
+    traffic.
     """
     carry0, step = _closed_loop(plant_name, initial_state, robot, surface, controller, sensors, key,
                                 smoothing, substeps, fall_angle)
@@ -234,6 +237,8 @@ def simulate_reduce(
         carry, (row, bad) = step(carry, (k, reference(k * dt)))
         return (carry, reduce(acc, row, k, was_stopped, bad)), None
 
+    if remat:
+        body = jax.checkpoint(body)
     (_, acc), _ = jax.lax.scan(body, (carry0, acc0), jnp.arange(steps), unroll=unroll)
     return acc
 

@@ -144,7 +144,7 @@ def from_controller(params: ControllerParams, alpha_cap: float = 0.99) -> Uncons
 def example_loss(index, u: Unconstrained, base: ControllerParams, seed, dist: mc.Distributions,
                  nominal: RobotParams, steps: int, horizon, temperature, friction_temperature,
                  weights: LossWeights = LossWeights(), scenario: str = "random",
-                 fields: tuple = PAPER_FIELDS):
+                 fields: tuple = PAPER_FIELDS, remat: bool = False):
     """Loss of one sampled example (see the module docstring); ``index`` picks the sample."""
     key = jax.random.fold_in(jax.random.PRNGKey(seed), index)
     k_params, k_sensors, k_noise = jax.random.split(key, 3)
@@ -175,17 +175,18 @@ def example_loss(index, u: Unconstrained, base: ControllerParams, seed, dist: mc
     total, _ = sim.simulate_reduce(
         "longitudinal", init, reference, steps, robot, mc.sample_surface(p), ctrl, reduce,
         (jnp.zeros(()), jnp.zeros(())), mc.sample_sensors(p, k_sensors), k_noise,
-        ContactSmoothing(friction=friction_temperature))
+        ContactSmoothing(friction=friction_temperature), remat=remat)
     return total / jnp.maximum(jnp.minimum(horizon, steps), 1)
 
 
 def batch_loss(u, indices, base, seed, dist, nominal, steps, horizon, temperature,
                friction_temperature, weights=LossWeights(), scenario="random",
-               fields=PAPER_FIELDS):
-    """Mean :func:`example_loss` over an index batch (vmapped)."""
+               fields=PAPER_FIELDS, remat=False):
+    """Mean :func:`example_loss` over an index batch (vmapped); ``remat``: see
+    :func:`twipjax.sim.simulate_reduce`."""
     losses = jax.vmap(lambda i: example_loss(i, u, base, seed, dist, nominal, steps, horizon,
                                              temperature, friction_temperature, weights,
-                                             scenario, fields))(indices)
+                                             scenario, fields, remat))(indices)
     return jnp.mean(losses)
 
 
