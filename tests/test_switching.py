@@ -217,16 +217,11 @@ def test_friction_estimate_reads_mu_k_while_sliding():
     sliding = (slip > 0.05) & ~fallen
     steady = sliding & np.concatenate([np.zeros(60, bool), sliding[:-60]])  # 60 ms into a slide
     assert steady.sum() > 50
-    # the ground carries μ_k N, N = the dynamic normal force (it swings with the pitch motion)
-    carried = ICE[1] * np.asarray(traj.normal_force) / ((P.m_body + 2 * P.m_wheel) * P.g)
-    beta, lagged, prev = 1e-3 / (0.01 + 1e-3), [], 0.0
-    for x in carried:  # the estimator's own 10 ms low-pass
-        prev = prev + beta * (x - prev)
-        lagged.append(prev)
-    # 10 %: F̂_d (eq. 10) pairs the last period's measured torque with this period's ω̇, which
-    # lags the ground force by a period where the torque changes fast
-    np.testing.assert_allclose(mu[steady], np.asarray(lagged)[steady], rtol=0.1)
-    assert abs(mu[steady].mean() - ICE[1]) < 0.1 * ICE[1]
+    # F̂_d / N̂ with N̂ from the pitch signals: the ground carries μ_k N, so μ̂ reads μ_k.
+    # 10 %: F̂_d (eq. 10) pairs the last period's measured torque with this period's ω̇, which lags
+    # the ground force by a period where the torque changes fast (measured: 0.092 to 0.102)
+    np.testing.assert_allclose(mu[steady], ICE[1], rtol=0.1)
+    assert abs(mu[steady].mean() - ICE[1]) < 0.02 * ICE[1]
 
 
 def test_metrics_of_the_limiter_extremes():

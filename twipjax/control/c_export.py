@@ -127,7 +127,7 @@ static inline void twip_step(twip_state *s, const twip_inputs *in, twip_outputs 
     double angle[2], rate[2], wacc[2], eta[2];
     double pacc_raw, pacc, sn, co, vdot_raw, cacc, norm, v_wheel, e_v, vel_int, u_pitch, u_vel_cmd;
     double e_yaw, yaw_int, u_yaw, force, pendulum, tau_max, gate, limited_input, bound, clipped;
-    double limited, tau, indicator, friction, demand, threshold;
+    double limited, tau, indicator, friction, demand, threshold, normal;
     const double *x = &in->v_ref;
     int i;
     if (s->fault) {{ twip_trip_(s, out, s->fault); return; }}
@@ -181,7 +181,9 @@ static inline void twip_step(twip_state *s, const twip_inputs *in, twip_outputs 
     indicator = eta[0] > eta[1] ? eta[0] : eta[1];
     if (TWIP_INDICATOR_FILTERED > 0.0)
         indicator = s->indicator + TWIP_BETA_INDICATOR * (indicator - s->indicator);
-    friction = s->friction + TWIP_BETA_FRICTION * (fabs(force) / TWIP_WEIGHT - s->friction);
+    normal = TWIP_WEIGHT - TWIP_M_BODY * TWIP_L * (sn * pacc + co * (in->pitch_rate * in->pitch_rate));
+    if (normal < 0.1 * TWIP_WEIGHT) normal = 0.1 * TWIP_WEIGHT;
+    friction = s->friction + TWIP_BETA_FRICTION * (fabs(force) / normal - s->friction);
     demand = fabs(u_vel_cmd) / TWIP_DEMAND_NORM;
     threshold = TWIP_ETA_THRESHOLD + TWIP_FRICTION_GAIN * friction + TWIP_DEMAND_GAIN * demand;
 #if TWIP_MODE == TWIP_MODE_PID

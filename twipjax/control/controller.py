@@ -38,7 +38,9 @@ non-smooth law; every chattering-free variant is the same law with other
 * **filtered**: ζ is the indicator low-passed with time constant τ_ζ (``indicator_time_constant``).
 * **blend**: the limit engages gradually, ``gate = clip((ζ − η*) / w, 0, 1)``.
 * **friction-adaptive** threshold (the paper's §5 suggestion): ``μ̂`` is the friction in use,
-  ``|F̂_d| / ((m_B + 2 m_W) g)`` (eq. 10) low-passed with ``friction_time_constant`` — a lower
+  ``|F̂_d| / N̂`` (eq. 10 over the normal force estimated from the pitch signals,
+  :func:`~twipjax.control.estimators.normal_force_estimate`) low-passed with
+  ``friction_time_constant`` — a lower
   bound on μ_s while the wheels grip and ≈ μ_k while they slide — and
   ``d = |u_vel| / ((m_B + 2 m_W) r² + 2 J_W) / ω̇_max`` is the wheel acceleration the velocity loop
   demands on a gripping floor (no-slip eq. 1 at θ = 0) as a fraction of ω̇_max, so that
@@ -406,7 +408,8 @@ def controller_step(state: ControllerState, measurement: Measurement, reference:
                           state.indicator + beta_ind * (max_eta - state.indicator), max_eta)
     beta_mu = dt / (sw.friction_time_constant + dt)
     friction_estimate = state.friction_estimate + beta_mu * (
-        est.friction_in_use(force, model) - state.friction_estimate)
+        est.friction_in_use(force, measurement.pitch, measurement.pitch_rate, pitch_acc, model)
+        - state.friction_estimate)
     demand = est.demanded_wheel_acceleration(u_vel_cmd, model)
     threshold = switching_threshold(friction_estimate, demand, params)
     switch = limiter_gate(indicator, threshold, state.gate, sw, params.temperature)

@@ -87,14 +87,26 @@ def max_transmissible_torque(force, pitch, pitch_rate, pitch_acc, alpha, params:
     return (k + params.r) * force + k * pendulum
 
 
-def friction_in_use(force, params: RobotParams):
-    """``|F̂_d| / ((m_B + 2 m_W) g)``: the friction coefficient the ground is carrying.
+def normal_force_estimate(pitch, pitch_rate, pitch_acc, params: RobotParams):
+    """N̂ = (m_B + 2 m_W) g − m_B l (sinθ θ̈ + cosθ θ̇²), N, floored at a tenth of the weight.
+
+    The vertical balance of the longitudinal model (its module docstring) with the measured pitch
+    signals; the floor keeps μ̂ bounded when the robot bounces off the ground.
+    """
+    weight = (params.m_body + 2.0 * params.m_wheel) * params.g
+    n = weight - params.m_body * params.l * (jnp.sin(pitch) * pitch_acc
+                                             + jnp.cos(pitch) * pitch_rate**2)
+    return jnp.maximum(n, 0.1 * weight)
+
+
+def friction_in_use(force, pitch, pitch_rate, pitch_acc, params: RobotParams):
+    """``|F̂_d| / N̂``: the friction coefficient the ground is carrying (eq. 10 over
+    :func:`normal_force_estimate`).
 
     A lower bound on μ_s while the wheels grip; ≈ μ_k while they slide (the ground then transmits
-    the kinetic force). The normal force is the static weight (the pendulum's vertical reaction is
-    left out).
+    μ_k N).
     """
-    return jnp.abs(force) / ((params.m_body + 2.0 * params.m_wheel) * params.g)
+    return jnp.abs(force) / normal_force_estimate(pitch, pitch_rate, pitch_acc, params)
 
 
 def demanded_wheel_acceleration(u_vel, params: RobotParams):

@@ -404,7 +404,9 @@ class FrozenController:
             indicator = self._indicator + self._beta_ind * (max(eta) - self._indicator)
         else:
             indicator = max(eta)
-        mu = self._mu + self._beta_mu * (abs(force) / self._weight - self._mu)
+        normal = self._weight - rob["m_body"] * rob["l"] * (s * pacc + co * pitch_rate**2)
+        normal = max(normal, 0.1 * self._weight)
+        mu = self._mu + self._beta_mu * (abs(force) / normal - self._mu)
         demand = abs(u_vel_cmd) / self._demand_norm
         threshold = c.eta_threshold + sw["friction_gain"] * mu + sw["demand_gain"] * demand
         mtte = self._mode == MODES["mtte"]
