@@ -386,8 +386,9 @@ def main(argv=None):
         except Exception as e:  # MJX missing on this machine
             results["mjx"] = {"skipped": f"{type(e).__name__}: {e}"}
     grad_batches = [8] if args.quick else ([32, 1024, 16384] if gpu else [32, 256])
+    remats = (False,) if args.quick else (False, True)
     results["gradient_batches"] = [bench_gradient(b, steps, args.repeats, remat)
-                                   for remat in (False, True) for b in grad_batches]
+                                   for remat in remats for b in grad_batches]
     results["gradient"] = results["gradient_batches"][0]
     if not args.skip_tuning:
         results["tuning_to_fixed_loss"] = bench_tuning(args.quick, args.tune_target)

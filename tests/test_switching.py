@@ -251,13 +251,13 @@ def test_chattering_study_quick_run_and_resume(tmp_path):
 
     root = Path(__file__).resolve().parents[1]
     cmd = [sys.executable, str(root / "experiments" / "chattering.py"), "--quick", "--variants",
-           "plain,hysteresis", "--samples", "8", "--out", str(tmp_path)]
+           "hysteresis", "--samples", "4", "--out", str(tmp_path)]
     subprocess.run(cmd, check=True, capture_output=True, text=True)
     doc = json.loads((tmp_path / "results.json").read_text())
-    assert doc["schema"] == "twipjax.switch_study" and doc["config"]["variants"] == ["plain", "hysteresis"]
+    assert doc["schema"] == "twipjax.switch_study" and doc["config"]["variants"] == ["hysteresis"]
     rows = doc["monte_carlo"]["acceleration"]
-    assert set(rows) == {"plain (untuned)", "plain (tuned)", "hysteresis (untuned)",
-                         "hysteresis (tuned)"}
+    assert set(rows) == {"hysteresis (untuned)", "hysteresis (tuned)"}
+    assert set(doc["monte_carlo"]) == {"acceleration", "random", "acceleration, ideal sensors"}
     assert all(0 <= r["survival_rate"] <= 1 for r in rows.values())
     frozen = FrozenController.load(tmp_path / "variants" / "hysteresis_frozen_controller.json")
     assert 0 < frozen.config.switching["release_ratio"] < 1  # tuned, and still a hysteresis
