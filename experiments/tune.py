@@ -335,14 +335,16 @@ def plot_scenarios(out, robot, paper, tuned, duration):
     from twipjax import sim
     from twipjax.scenarios import SCENARIOS, paper_scenario
 
+    # one compile for all eight runs: every scenario has the same shapes
+    run = jax.jit(lambda d, c: sim.simulate("full", d.initial_state, d.reference, robot,
+                                            d.surface, c))
     fig, axes = plt.subplots(2, len(SCENARIOS), figsize=(4.2 * len(SCENARIOS), 6), squeeze=False)
     for j, name in enumerate(SCENARIOS):
         data, info = paper_scenario(name, robot, duration=duration)
         data = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32)
                             if jnp.asarray(x).dtype.kind == "f" else x, data)
         for label, c in (("paper", paper), ("tuned", tuned)):
-            traj = jax.jit(lambda d, c: sim.simulate("full", d.initial_state, d.reference, robot,
-                                                     d.surface, c))(data, c)
+            traj = run(data, c)
             t = np.asarray(traj.t)
             axes[0, j].plot(t, np.degrees(np.asarray(traj.pitch)), label=label)
             axes[1, j].plot(t, np.asarray(traj.v), label=label)
