@@ -215,7 +215,7 @@ def paper_acceleration_runs(controllers: dict, robot, duration=8.0):
     """The paper's acceleration scenario (full model, ideal sensors), exact law: metrics and
     trajectories per controller."""
     from twipjax import sim
-    from twipjax.scenarios import paper_scenario
+    from twipjax.scenarios import paper_scenario, reference_at
 
     jax.config.update("jax_enable_x64", True)
     data, info = paper_scenario("acceleration", robot, duration=duration)
@@ -225,13 +225,8 @@ def paper_acceleration_runs(controllers: dict, robot, duration=8.0):
                                 controllers[n])._replace(model=robot) for n in names])
     ref = data.reference
     n_steps = ref.v_ref.shape[0]
-
-    def reference(t):
-        k = jnp.clip(jnp.round(t / DT).astype(jnp.int32), 0, n_steps - 1)
-        return jax.tree.map(lambda a: a[k], ref)
-
     metrics = jax.jit(jax.vmap(lambda c: swm.simulate_switching_metrics(
-        "full", data.initial_state, reference, n_steps, robot, data.surface, c)))(ctrls)
+        "full", data.initial_state, reference_at(ref, DT), n_steps, robot, data.surface, c)))(ctrls)
     traj = jax.jit(jax.vmap(lambda c: sim.simulate("full", data.initial_state, ref, robot,
                                                    data.surface, c)))(ctrls)
     jax.config.update("jax_enable_x64", False)

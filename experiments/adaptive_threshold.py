@@ -31,30 +31,23 @@ MUS = tuple(np.round(np.arange(0.02, 0.31, 0.02), 3))
 
 def survival_vs_mu(args, robot, tuned, raw):
     """Fell/upright on the paper's layouts for μ_k in MUS (μ_s = 2 μ_k), full model, exact."""
-    from twipjax import sim
+    from twipjax.optimize import reproduce
     from twipjax.optimize.outcomes import outcome
-    from twipjax.scenarios import paper_scenario, stack
 
     jax.config.update("jax_enable_x64", True)
     names = list(tuned)
     mus = MUS[::3] if args.quick else MUS
+    ctrls = [jax.tree.map(lambda x: np.asarray(x, np.float64)
+                          if np.asarray(x).dtype.kind == "f" else np.asarray(x),
+                          tuned[n])._replace(model=robot) for n in names]
     out = {}
     for scenario in ("acceleration", "deceleration"):
-        data, ctrls, keys = [], [], []
-        for mu in mus:
-            d, _ = paper_scenario(scenario, robot, ice=(2 * float(mu), float(mu)),
-                                  duration=4.0 if args.quick else 8.0)
-            for n in names:
-                c = jax.tree.map(lambda x: np.asarray(x, np.float64)
-                                 if np.asarray(x).dtype.kind == "f" else np.asarray(x), tuned[n])
-                data.append(d)
-                ctrls.append(c._replace(model=robot))
-                keys.append((float(mu), n))
-        o = jax.jit(jax.vmap(lambda d, c: outcome(sim.simulate(
-            "full", d.initial_state, d.reference, robot, d.surface, c))))(stack(data), stack(ctrls))
+        cases, data, ctrl = reproduce.ice_sweep(robot, scenario, ctrls, mus,
+                                                duration=4.0 if args.quick else 8.0)
+        o = jax.jit(lambda d, c: jax.vmap(outcome)(reproduce.simulate_grid(robot, d, c)))(data, ctrl)
         fell = np.asarray(o.fell)
-        out[scenario] = {n: {str(mu): bool(fell[i]) for i, (mu, m) in enumerate(keys) if m == n}
-                         for n in names}
+        out[scenario] = {n: {str(mu): bool(fell[k]) for k, (mu, i) in enumerate(cases) if i == j}
+                         for j, n in enumerate(names)}
     jax.config.update("jax_enable_x64", False)
     plot_mu(args.out / "survival_vs_mu.png", out)
     plot_signals(args.out / "adaptive_signals.png", robot, tuned)

@@ -36,8 +36,8 @@ from _common import load_robot, provenance  # noqa: E402
 from twipjax.control.controller import MODES, paper_controller  # noqa: E402
 from twipjax.jsonio import atomic_write_json, atomic_write_text  # noqa: E402
 from twipjax.optimize import adversary as adv  # noqa: E402
+from twipjax.optimize import reproduce  # noqa: E402
 from twipjax.optimize.outcomes import outcome  # noqa: E402
-from twipjax.scenarios import paper_scenario, stack  # noqa: E402
 
 MU_GRID = tuple(np.round(np.arange(0.02, 0.41, 0.02), 3))
 ADVERSARY_SCENARIOS = ("acceleration", "deceleration")
@@ -81,17 +81,13 @@ def smallest_mu(names, robot, quick):
     jax.config.update("jax_enable_x64", True)
     grid = MU_GRID[::4] if quick else MU_GRID
     out = {}
+    ctrls = [paper_controller(n, model=robot) for n in names]
     for scenario in ("acceleration", "deceleration", "solo_wheel"):
-        data, ctrls, keys = [], [], []
-        for mu in grid:
-            d, _ = paper_scenario(scenario, robot, ice=(2 * float(mu), float(mu)),
-                                  duration=4.0 if quick else 8.0)
-            for n in names:
-                data.append(d)
-                ctrls.append(paper_controller(n, model=robot))
-                keys.append((float(mu), n))
-        o = jax.jit(jax.vmap(lambda d, c: outcome(_full(d, c, robot))))(stack(data), stack(ctrls))
+        cases, data, ctrl = reproduce.ice_sweep(robot, scenario, ctrls, grid,
+                                                duration=4.0 if quick else 8.0)
+        o = jax.jit(lambda d, c: jax.vmap(outcome)(reproduce.simulate_grid(robot, d, c)))(data, ctrl)
         fell = np.asarray(o.fell)
+        keys = [(mu, names[i]) for mu, i in cases]
         out[scenario] = {}
         for n in names:
             f = {mu: bool(fell[i]) for i, (mu, m) in enumerate(keys) if m == n}
@@ -105,12 +101,6 @@ def smallest_mu(names, robot, quick):
                                 "smallest_mu_k_all_above_survive": above}
     jax.config.update("jax_enable_x64", False)
     return out
-
-
-def _full(d, c, robot):
-    from twipjax import sim
-
-    return sim.simulate("full", d.initial_state, d.reference, robot, d.surface, c)
 
 
 def adversary_run(name, scenario, robot, box, args, steps_sim):

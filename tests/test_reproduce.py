@@ -103,3 +103,15 @@ def test_unknown_scenario_and_malformed_files(tmp_path):
         read_json(bad)
     with pytest.raises(ValueError, match="expected a JSON object"):
         robot_from_dict([1, 2, 3])
+
+
+def test_ice_sweep_builds_the_paper_layout_at_each_friction():
+    from twipjax.control.controller import paper_controller
+
+    ctrls = [paper_controller("pid"), paper_controller("proposed")]
+    cases, data, ctrl = reproduce.ice_sweep(paper_robot(), "acceleration", ctrls, [0.05, 0.2])
+    assert cases == [(0.05, 0), (0.05, 1), (0.2, 0), (0.2, 1)]
+    np.testing.assert_allclose(np.asarray(data.surface.patch_mu_k[:, 0]), [0.05, 0.05, 0.2, 0.2])
+    np.testing.assert_allclose(np.asarray(data.surface.patch_mu_s[:, 0]), [0.1, 0.1, 0.4, 0.4])
+    np.testing.assert_allclose(np.asarray(data.surface.patch_x_start[:, 0]), 1.0)  # the paper's ice
+    assert np.asarray(ctrl.mode).tolist() == [0, 2, 0, 2]

@@ -24,7 +24,7 @@ from twipjax.dynamics.params import paper_robot
 from twipjax.dynamics.surface import ICE, Patch, make_surface
 from twipjax.optimize import monte_carlo as mc
 from twipjax.optimize import switching as swm
-from twipjax.scenarios import paper_scenario, stack
+from twipjax.scenarios import paper_scenario, reference_at, stack
 
 P = paper_robot()
 SETTINGS = {
@@ -175,12 +175,7 @@ def test_variant_signals(variant_runs):
 def test_filtered_indicator_delays_detection():
     """The paper's warning: a low-pass on the indicator delays the detection of a slip."""
     data, _ = paper_scenario("acceleration", P, duration=4.0)
-    ref = data.reference
-
-    def reference(t):
-        k = jnp.clip(jnp.round(t / 1e-3).astype(jnp.int32), 0, ref.v_ref.shape[0] - 1)
-        return jax.tree.map(lambda a: a[k], ref)
-
+    reference = reference_at(data.reference)
     ctrls = stack([paper_controller("proposed"),
                    paper_controller("proposed", switching=SETTINGS["filtered"])])
     m = jax.jit(jax.vmap(lambda c: swm.simulate_switching_metrics(
@@ -227,12 +222,7 @@ def test_friction_estimate_reads_mu_k_while_sliding():
 def test_metrics_of_the_limiter_extremes():
     """pid never engages; mtte engages once, at the first period, and stays."""
     data, _ = paper_scenario("acceleration", P, duration=2.0)
-    ref = data.reference
-
-    def reference(t):
-        k = jnp.clip(jnp.round(t / 1e-3).astype(jnp.int32), 0, ref.v_ref.shape[0] - 1)
-        return jax.tree.map(lambda a: a[k], ref)
-
+    reference = reference_at(data.reference)
     ctrls = stack([paper_controller("pid"), paper_controller("mtte")])
     m = jax.jit(jax.vmap(lambda c: swm.simulate_switching_metrics(
         "full", data.initial_state, reference, 2000, P, data.surface, c)))(ctrls)

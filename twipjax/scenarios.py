@@ -104,6 +104,18 @@ def paper_scenario(name: str, robot: RobotParams, *, dt: float = 1e-3, duration:
     return data, ScenarioInfo(name, tuple(sections), step_x)
 
 
+def reference_at(reference: Reference, dt: float = 1e-3):
+    """``t -> Reference`` that looks up a per-period profile (each leaf (n,)) at period round(t/dt),
+    held at its ends: the form :func:`twipjax.sim.simulate_reduce` takes."""
+    n = jnp.shape(reference.v_ref)[0]
+
+    def at(t):
+        k = jnp.clip(jnp.round(t / dt).astype(jnp.int32), 0, n - 1)
+        return Reference(reference.v_ref[k], reference.yaw_rate_ref[k])
+
+    return at
+
+
 def stack(items: list[Any]):
     """Stack pytrees along a new leading axis (for ``vmap``)."""
     import jax

@@ -32,6 +32,23 @@ def grid(robot: RobotParams, scenarios=SCENARIOS, controllers=CONTROLLERS, *, ic
     return cases, stack(data), stack(ctrl)
 
 
+def ice_sweep(robot: RobotParams, scenario: str, controllers, mu_ks, *, mu_k_ratio=0.5,
+              duration=None):
+    """Host-side inputs for the paper's layout of ``scenario`` with the ice's μ_k in ``mu_ks``
+    (μ_s = μ_k / ``mu_k_ratio``; the paper's ice has 0.5), each under every controller of the
+    list ``controllers``: ``(cases, data, ctrl)`` with ``cases`` a list of (μ_k, controller index).
+    """
+    kwargs = {} if duration is None else {"duration": duration}
+    cases, data, ctrl = [], [], []
+    for mu in mu_ks:
+        d, _ = paper_scenario(scenario, robot, ice=(float(mu) / mu_k_ratio, float(mu)), **kwargs)
+        for i, c in enumerate(controllers):
+            cases.append((float(mu), i))
+            data.append(d)
+            ctrl.append(c)
+    return cases, stack(data), stack(ctrl)
+
+
 def simulate_grid(robot: RobotParams, data, ctrl, sensors: SensorConfig = IDEAL_SENSORS, key=None,
                   plant="full"):
     """Vmapped :func:`twipjax.sim.simulate` over the leading axis of the inputs."""
