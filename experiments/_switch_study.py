@@ -28,7 +28,11 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _common import git_commit  # noqa: E402
 from tune import f32, schedules  # noqa: E402
 
-from twipjax.control.controller import SwitchingParams, paper_controller  # noqa: E402
+from twipjax.control.controller import (  # noqa: E402
+    SwitchingParams,
+    paper_controller,
+    params_from_frozen,
+)
 from twipjax.control.frozen import FrozenController, config_from_params  # noqa: E402
 from twipjax.jsonio import atomic_write_json, read_json  # noqa: E402
 from twipjax.optimize import monte_carlo as mc  # noqa: E402
@@ -101,8 +105,6 @@ def run_variants(out: Path, names, robot, args, label: str):
             if doc.get("schema") == VARIANT_SCHEMA and doc.get("config_hash") == digest:
                 print(f"{name}: already tuned (resume)")
                 frozen = FrozenController.load(folder / f"{name}_frozen_controller.json")
-                from twipjax.control.controller import params_from_frozen
-
                 tuned[name] = params_from_frozen(frozen.config, robot)
                 continue
         t0 = time.time()

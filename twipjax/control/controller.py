@@ -88,6 +88,7 @@ from twipjax.control.defaults import (  # noqa: F401  (re-exported)
     PAPER_ETA_THRESHOLD,
     PAPER_GAINS,
     PAPER_YAW_GAINS,
+    PLAIN_SWITCHING,
 )
 from twipjax.dynamics.params import RobotParams, paper_robot, validate_robot
 from twipjax.dynamics.sensors import Measurement
@@ -98,12 +99,18 @@ class SwitchingParams(NamedTuple):
     """Parameters of the proposed limiter's switch (module docstring); the defaults are the paper's
     plain switch."""
 
-    release_ratio: Any = 1.0  # () ρ_off in (0, 1]: release below ρ_off η* (1: no hysteresis)
-    indicator_time_constant: Any = 0.0  # () s, τ_ζ >= 0: low-pass on max_i η_i (0: none)
-    blend_width: Any = 0.0  # () w >= 0, η units: the limit ramps in over [η*, η* + w] (0: switch)
-    friction_gain: Any = 0.0  # () k_μ >= 0: η* grows by k_μ μ̂
-    demand_gain: Any = 0.0  # () k_a >= 0: η* grows by k_a d
-    friction_time_constant: Any = 0.05  # () s, > 0: low-pass of the friction-in-use estimate μ̂
+    # ρ_off in (0, 1]: release below ρ_off η* (1: no hysteresis)
+    release_ratio: Any = PLAIN_SWITCHING["release_ratio"]
+    # s, τ_ζ >= 0: low-pass on max_i η_i (0: none)
+    indicator_time_constant: Any = PLAIN_SWITCHING["indicator_time_constant"]
+    # w >= 0, η units: the limit ramps in over [η*, η* + w] (0: on-off)
+    blend_width: Any = PLAIN_SWITCHING["blend_width"]
+    # k_μ >= 0: η* grows by k_μ μ̂
+    friction_gain: Any = PLAIN_SWITCHING["friction_gain"]
+    # k_a >= 0: η* grows by k_a d
+    demand_gain: Any = PLAIN_SWITCHING["demand_gain"]
+    # s, > 0: low-pass of the friction-in-use estimate μ̂
+    friction_time_constant: Any = PLAIN_SWITCHING["friction_time_constant"]
 
 
 PLAIN_SWITCH = SwitchingParams()

@@ -50,6 +50,7 @@ from twipjax.control.defaults import (
     PAPER_ETA_THRESHOLD,
     PAPER_GAINS,
     PAPER_YAW_GAINS,
+    PLAIN_SWITCHING,
 )
 from twipjax.dynamics.params import RobotParams
 from twipjax.jsonio import atomic_write_json, check_document, finite_float, read_json
@@ -68,9 +69,6 @@ SWITCHING_FIELDS = {  # JSON name -> SwitchingParams field
     "demand_gain": "demand_gain",
     "friction_time_constant_s": "friction_time_constant",
 }
-PLAIN_SWITCHING = {"release_ratio": 1.0, "indicator_time_constant": 0.0, "blend_width": 0.0,
-                   "friction_gain": 0.0, "demand_gain": 0.0, "friction_time_constant": 0.05}
-"""The paper's plain switch (as :data:`twipjax.control.controller.PLAIN_SWITCH`)."""
 V1_GRAVITY = 9.81
 PROCESSING_FIELDS = ("filter_time_constant_s", "mtt_slew_rate_nm_per_s", "max_wheel_speed_rad_s",
                      "fall_angle_deg")
