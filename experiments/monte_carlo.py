@@ -10,6 +10,27 @@ devices (``jax.sharding``). Each finished chunk is written atomically to ``DIR/c
 the same command again resumes after the last finished chunk. At the end: ``DIR/summary.json``
 (survival with Wilson 95 % intervals, quantiles, env-steps/s, the resolved configuration),
 ``DIR/samples.npz`` (sampled parameters and per-sample outcomes) and two figures.
+
+Chunk sizing: a chunk holds ``min(--chunk-size, --samples)`` samples rounded up to the next
+multiple of LANES (32) × the local device count, so that every device gets a multiple of LANES
+(e.g. 100 samples on one device or on four: one chunk of 128; 5000 samples with --chunk-size
+4096 on one device: two chunks of 4096). Sample ``i`` is drawn from its own key
+``fold_in(PRNGKey(seed), i)`` and every device's share is a LANES multiple, so the results are
+bit-identical whatever --chunk-size and the device count. The padding samples beyond --samples
+are simulated and dropped: they count neither in the progress bar's live survival (postfix ``n``:
+samples counted so far) nor in the summary, which therefore agree exactly at the end. The chunk
+size is recorded in ``DIR/run.json``: chunk files are indexed by chunk number, so resuming into
+DIR with a different chunk size (another --chunk-size, or a device count that rounds it
+differently) is refused.
+
+summary.json, beside the per-controller statistics (``controllers``, over the first --samples
+samples): ``samples`` (the requested count), ``simulated_samples`` (what the chunks simulated,
+padding included, over all chunks), ``chunk_size`` and ``chunks`` (the layout), ``steps`` (control
+periods per run: --duration / the controllers' ``dt``, 1 ms by default), ``env_steps`` (this
+invocation's simulated samples, padding included, × controllers × steps; 0 when every chunk was
+already on disk), ``env_steps_per_s`` (``env_steps`` per second of run time, compile included in
+the first chunk; null when this invocation simulated nothing), ``devices``,
+``config``, ``config_hash`` and ``provenance``.
 """
 
 from __future__ import annotations
@@ -18,7 +39,6 @@ import argparse
 import hashlib
 import io
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -57,7 +77,9 @@ def parse_args(argv):
                     help="analytic plant; default: longitudinal, or full when ice may lie under "
                          "one wheel")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--chunk-size", type=int, default=4096)
+    ap.add_argument("--chunk-size", type=int, default=4096,
+                    help="most samples per jit call; the chunk is min(--chunk-size, --samples) "
+                         "rounded up to LANES (32) per device × the device count")
     ap.add_argument("--duration", type=float, default=8.0)
     ap.add_argument("--distributions", default=None, help="JSON object of distribution overrides")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
@@ -115,6 +137,29 @@ def resolve(args):
         "controller_params_file": args.controller_params,
     }
     return config, dist, robot, stack(ctrls)
+
+
+def chunk_layout(samples: int, chunk_size: int, n_devices: int, lanes: int = LANES):
+    """``(per_device, chunk, n_chunks)``: the chunk is ``min(chunk_size, samples)`` rounded up to
+    the smallest multiple of ``lanes`` per device × ``n_devices``; ``n_chunks`` cover ``samples``."""
+    if min(samples, chunk_size, n_devices, lanes) <= 0:
+        raise ValueError("samples, chunk_size, n_devices and lanes must be positive")
+    requested = min(chunk_size, samples)
+    per_device = -(-requested // (n_devices * lanes)) * lanes
+    chunk = per_device * n_devices
+    return per_device, chunk, -(-samples // chunk)
+
+
+def survivors(outcomes: dict, names: list[str], valid: int) -> np.ndarray:
+    """Survivors per controller among the first ``valid`` samples of a chunk's outcomes (keyed by
+    Summary field), counted exactly as :func:`mc.summarize` counts them for summary.json."""
+    stats = mc.summarize({k: np.asarray(v)[:valid] for k, v in outcomes.items()}, names)
+    return np.array([stats[n]["survived"] for n in names], dtype=np.int64)
+
+
+def live_postfix(names, survived, seen):
+    """The progress bar's live figures: survival over the ``seen`` requested samples so far."""
+    return {"n": seen, **{n: f"{s / seen:.3f}" for n, s in zip(names, survived)}}
 
 
 def config_hash(config):
@@ -191,17 +236,8 @@ def main(argv=None):
                          else jnp.asarray(x, ftype), ctrls)
     out = args.out
     chunks_dir = out / "chunks"
-    chunks_dir.mkdir(parents=True, exist_ok=True)
     digest = config_hash(config)
     manifest = out / "run.json"
-    if manifest.exists():
-        previous = read_json(manifest)
-        if previous.get("config_hash") != digest:
-            raise SystemExit(f"{out} holds a run with a different configuration "
-                             f"({previous.get('config_hash')} != {digest}); use another --out")
-    else:
-        atomic_write_json(manifest, {"schema": SCHEMA + ".run", "version": 1,
-                                     "config_hash": digest, "config": config})
 
     devices = jax.local_devices()
     mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
@@ -210,22 +246,50 @@ def main(argv=None):
     # vector code path for every element, so a sample's result is bit-identical whatever the
     # chunk size and the device count (a ragged tail would use scalar code and differ in the
     # last bits). Padding samples beyond --samples are computed and dropped.
-    per_device = int(math.ceil(args.chunk_size / len(devices) / LANES) * LANES)
-    chunk = per_device * len(devices)
-    n_chunks = int(math.ceil(args.samples / chunk))
+    per_device, chunk, n_chunks = chunk_layout(args.samples, args.chunk_size, len(devices))
+    layout = {"chunk_size": chunk, "per_device": per_device, "devices": len(devices),
+              "chunk_size_arg": args.chunk_size}
+    mismatch = (f"; this invocation's chunk is {chunk} samples (--chunk-size {args.chunk_size} "
+                f"on {len(devices)} device(s)). Chunk files are indexed by chunk number, so "
+                f"resume with the same --chunk-size and device count, or use another --out")
+    if manifest.exists():
+        previous = read_json(manifest)
+        if previous.get("config_hash") != digest:
+            raise SystemExit(f"{out} holds a run with a different configuration "
+                             f"({previous.get('config_hash')} != {digest}); use another --out")
+        before = previous.get("layout", {}).get("chunk_size")
+        if before is not None and before != chunk:
+            old = previous["layout"]
+            raise SystemExit(f"{out} holds chunks of {before} samples (--chunk-size "
+                             f"{old.get('chunk_size_arg')} on {old.get('devices')} device(s))"
+                             + mismatch)
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(manifest, {"schema": SCHEMA + ".run", "version": 1,
+                                     "config_hash": digest, "config": config, "layout": layout})
+    chunks_dir.mkdir(parents=True, exist_ok=True)
+    steps = int(round(args.duration / float(np.asarray(ctrls.dt).reshape(-1)[0])))  # as run_sample
     run = jax.jit(lambda idx: mc.run_chunk(idx, args.seed, dist, robot, ctrls, config["plant"],
                                            args.scenario, args.duration))
 
-    done = sorted(int(p.stem.split("_")[1]) for p in chunks_dir.glob("chunk_*.npz"))
-    survived = np.zeros(len(names))
+    def valid(ci):  # samples of chunk ci with index < --samples
+        return min(chunk, args.samples - ci * chunk)
+
+    done = sorted(i for i in (int(p.stem.split("_")[1]) for p in chunks_dir.glob("chunk_*.npz"))
+                  if i < n_chunks)
+    survived = np.zeros(len(names), dtype=np.int64)
     seen = 0
     for i in done:
         with np.load(chunks_dir / f"chunk_{i:06d}.npz") as z:
-            ok = ~(z["out_fell"] | z["out_diverged"])
-            survived += ok.sum(axis=0)
-            seen += ok.shape[0]
-    steps = int(round(args.duration / 1e-3))
+            rows = z["out_fell"].shape[0]
+            if rows != chunk:  # a run.json from before the layout was recorded
+                raise SystemExit(f"{out}: chunk {i} holds {rows} samples" + mismatch)
+            survived += survivors({k[4:]: z[k] for k in z.files if k.startswith("out_")}, names,
+                                  valid(i))
+            seen += valid(i)
     bar = tqdm(total=n_chunks, initial=len(done), desc="monte_carlo", unit="chunk")
+    if seen:
+        bar.set_postfix(live_postfix(names, survived, seen))
     run_time = 0.0
     new_samples = 0
     for ci in range(n_chunks):
@@ -239,14 +303,14 @@ def main(argv=None):
         params, outcomes = jax.block_until_ready(run(idx_dev))
         run_time += time.time() - t0
         save_chunk(chunks_dir / f"chunk_{ci:06d}.npz", params, outcomes)
-        ok = ~(np.asarray(outcomes.fell) | np.asarray(outcomes.diverged))
-        survived += ok.sum(axis=0)
-        seen += ok.shape[0]
+        survived += survivors(outcomes._asdict(), names, valid(ci))
+        seen += valid(ci)
         new_samples += chunk
-        bar.set_postfix({n: f"{s / seen:.3f}" for n, s in zip(names, survived)})
+        bar.set_postfix(live_postfix(names, survived, seen))
         bar.update()
     bar.close()
-    finished = sorted(int(p.stem.split("_")[1]) for p in chunks_dir.glob("chunk_*.npz"))
+    finished = [i for i in (int(p.stem.split("_")[1]) for p in chunks_dir.glob("chunk_*.npz"))
+                if i < n_chunks]
     if len(finished) < n_chunks:
         print(f"stopped after {len(finished)}/{n_chunks} chunks; run again to resume")
         return
@@ -261,9 +325,13 @@ def main(argv=None):
     env_steps = new_samples * len(names) * steps
     summary = {
         "schema": SCHEMA, "version": 1, "controllers": stats,
-        "env_steps_per_s": (env_steps / run_time) if run_time > 0 else None,
-        "env_steps_per_s_note": "this invocation's chunks only, compile included in the first",
-        "devices": [str(d) for d in devices], "chunk_size": chunk,
+        "samples": args.samples, "simulated_samples": n_chunks * chunk,
+        "chunk_size": chunk, "chunks": n_chunks, "steps": steps, "env_steps": env_steps,
+        "env_steps_per_s": (env_steps / run_time) if run_time > 0 and env_steps else None,
+        "env_steps_per_s_note": "this invocation's simulated samples (padding included) × "
+                                "controllers × steps per second of run time, compile included "
+                                "in the first chunk",
+        "devices": [str(d) for d in devices],
         "config": config, "config_hash": digest, "provenance": provenance(),
     }
     atomic_write_json(out / "summary.json", summary)
