@@ -129,7 +129,8 @@ def untuned(name, robot):
     return paper_controller("proposed", model=robot, switching=swm.variant(name).switching)
 
 
-IDEAL_SENSORS = {"noise_scale": [0.0, 0.0], "bias_scale": [0.0, 0.0]}
+IDEAL_SENSORS = {"noise_scale": [0.0, 0.0], "bias_scale": [0.0, 0.0], "encoder_cpr": [0.0, 0.0],
+                 "sensor_delay": [0.0, 0.0], "attitude_time_constant": [0.0, 0.0]}
 """Distribution overrides for the ideal-sensor evaluation (detection delays without noise)."""
 
 

@@ -5,6 +5,13 @@
 Writes ``DIR/outcomes.json`` (a ``results`` list and the full configuration), one figure per
 scenario in the style of Figs. 7–14 (``DIR/scenario_<name>.png``) and the Fig. 3 step response
 (``DIR/fig3_step_response.png``). All twelve runs are one jitted, vmapped call.
+
+The matrix is then run again under ``realistic_sensors()`` (MEMS IMU with a complementary-filter
+pitch, 4096-count wrapping encoders, current-measured torque, one-period delays), ``--trials``
+seeded noise realisations per cell (trial j uses ``fold_in(PRNGKey(--seed), j)`` in every cell):
+``outcomes.json["realistic"]`` is a list of ``{scenario, controller, trials, survived, survival,
+survival_ci95: [lo, hi]}`` (Wilson 95 %), printed beside the deterministic table and drawn in
+``DIR/realistic_matrix.png``. ``--trials 0`` skips it.
 """
 
 from __future__ import annotations
@@ -25,7 +32,9 @@ from _common import load_robot, provenance  # noqa: E402
 from linear_analysis import plot_step_response  # noqa: E402
 
 from twipjax.control.controller import paper_controller  # noqa: E402
+from twipjax.dynamics.sensors import realistic_sensors  # noqa: E402
 from twipjax.jsonio import atomic_write_json  # noqa: E402
+from twipjax.optimize.monte_carlo import wilson_interval  # noqa: E402
 from twipjax.optimize import reproduce  # noqa: E402
 from twipjax.optimize.outcomes import outcome  # noqa: E402
 from twipjax.optimize.paper_outcomes import PAPER_REPORTED  # noqa: E402
@@ -33,6 +42,49 @@ from twipjax.scenarios import DURATION, SCENARIOS, paper_scenario  # noqa: E402
 from twipjax.sim import FALL_ANGLE  # noqa: E402
 
 BACKENDS = {"analytic": "full", "mjx": "mjx", "mjx_static": "mjx_static"}
+DEFAULT_TRIALS = 32
+
+
+def realistic_matrix(robot, cases, data, ctrl, plant, trials, seed):
+    """The twelve cells under ``realistic_sensors()``, ``trials`` seeded runs each."""
+    if trials == 0:
+        return []
+    run = jax.jit(lambda d, c: reproduce.simulate_grid_trials(robot, d, c, trials,
+                                                              realistic_sensors(), seed, plant))
+    summary = jax.block_until_ready(run(data, ctrl))
+    survived = ~(np.asarray(summary.fell) | np.asarray(summary.diverged))
+    out = []
+    for (name, mode), row in zip(cases, survived):
+        k = int(row.sum())
+        out.append({"scenario": name, "controller": mode, "trials": trials, "survived": k,
+                    "survival": k / trials, "survival_ci95": list(wilson_interval(k, trials))})
+    return out
+
+
+def plot_realistic(realistic, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 3.8))
+    width = 0.26
+    for j, mode in enumerate(reproduce.CONTROLLERS):
+        rows = [r for r in realistic if r["controller"] == mode]
+        x = np.arange(len(rows)) + (j - 1) * width
+        s = np.array([r["survival"] for r in rows])
+        lo, hi = np.array([r["survival_ci95"] for r in rows]).T
+        ax.bar(x, s, width, label=mode, yerr=[s - lo, hi - s], capsize=3)
+    ax.set_xticks(np.arange(len(SCENARIOS)))
+    ax.set_xticklabels(SCENARIOS)
+    ax.set(ylabel="survival", ylim=(0, 1.05),
+           title=f"Paper matrix under realistic sensors ({realistic[0]['trials']} trials a cell, "
+                 "Wilson 95 %)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, axis="y")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def event_index(info, traj_x):
@@ -52,7 +104,7 @@ def shade_events(ax, t, traj, i, info):
                             label=label, step="mid")
 
 
-def plot_scenario(name, cases, traj, infos, eta_star, path):
+def plot_scenario(name, cases, traj, infos, eta_star, path, r):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -90,7 +142,7 @@ def plot_scenario(name, cases, traj, infos, eta_star, path):
         ax[3].axhline(-math.degrees(FALL_ANGLE), color="k", ls=":", lw=0.8)
         ax[3].set(ylabel="pitch (deg, forward +)")
         if ncol == 5:
-            wr = np.asarray(traj.wheel_rate[i])[sl] * 0.127
+            wr = np.asarray(traj.wheel_rate[i])[sl] * r
             ax[4].plot(t[sl], wr[:, 0], label="V_L = rω_L")
             ax[4].plot(t[sl], wr[:, 1], label="V_R = rω_R")
             ax4b = ax[4].twinx()
@@ -121,11 +173,19 @@ def main(argv=None):
     ap.add_argument("--backend", default="analytic", choices=sorted(BACKENDS),
                     help="analytic: the full twipjax model; mjx: MuJoCo MJX soft contacts with "
                          "μ = μ_k; mjx_static: the same with μ = μ_s")
+    ap.add_argument("--trials", type=int, default=None,
+                    help=f"seeded realistic-sensor trials per cell (default {DEFAULT_TRIALS} on the "
+                         "analytic backend, 0 on MJX; 0: skip)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the realistic-sensor trials")
     ap.add_argument("--no-figures", action="store_true")
     args = ap.parse_args(argv)
+    if args.trials is None:
+        args.trials = DEFAULT_TRIALS if args.backend == "analytic" else 0
+    if args.trials < 0:
+        ap.error("--trials must be >= 0")
     jax.config.update("jax_enable_x64", True)
     started = time.time()
-    bar = tqdm(total=4, desc="reproduce_paper", unit="stage")
+    bar = tqdm(total=5, desc="reproduce_paper", unit="stage")
 
     robot = load_robot(args.robot)
     infos = {name: paper_scenario(name, robot)[1] for name in SCENARIOS}
@@ -139,6 +199,10 @@ def main(argv=None):
         raise FloatingPointError("a run produced NaN or inf; refusing to write results")
     outs = jax.vmap(outcome)(traj)
     sim_seconds = time.time() - started
+    bar.set_postfix_str(f"realistic sensors: {args.trials} trials × 12 cells")
+    bar.update()
+    realistic = realistic_matrix(robot, cases, data, ctrl, plant, args.trials, args.seed)
+    realistic_seconds = time.time() - started - sim_seconds
     bar.set_postfix_str("outcomes")
     bar.update()
 
@@ -172,6 +236,8 @@ def main(argv=None):
         "control_period_s": 1e-3,
         "fall_angle_deg": math.degrees(FALL_ANGLE),
         "sensors": "ideal",
+        "realistic_sensors": {k: float(v) for k, v in realistic_sensors()._asdict().items()},
+        "realistic_trials": args.trials, "realistic_seed": args.seed,
         "robot": robot._asdict(),
         "controllers": {m: {k: v for k, v in paper_controller(m, model=robot)._asdict().items()
                             if k != "model"} for m in reproduce.CONTROLLERS},
@@ -179,8 +245,9 @@ def main(argv=None):
                       for n, i in infos.items()},
     }
     doc = {
-        "schema": "twipjax.paper_outcomes", "version": 1, "results": results,
-        "configuration": config, "simulation_wall_time_s": sim_seconds, "provenance": provenance(),
+        "schema": "twipjax.paper_outcomes", "version": 2, "results": results,
+        "realistic": realistic, "configuration": config, "simulation_wall_time_s": sim_seconds,
+        "realistic_wall_time_s": realistic_seconds, "provenance": provenance(),
     }
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.out / "outcomes.json", doc)
@@ -189,7 +256,10 @@ def main(argv=None):
     if not args.no_figures:
         eta_star = float(paper_controller("proposed").eta_threshold)
         for name in SCENARIOS:
-            plot_scenario(name, cases, traj, infos, eta_star, args.out / f"scenario_{name}.png")
+            plot_scenario(name, cases, traj, infos, eta_star, args.out / f"scenario_{name}.png",
+                          robot.r)
+        if realistic:
+            plot_realistic(realistic, args.out / "realistic_matrix.png")
         plot_step_response(robot, args.out / "fig3_step_response.png")
     bar.update()
     bar.close()
@@ -202,8 +272,16 @@ def main(argv=None):
         print(f"{r['scenario']:13s} {r['controller']:10s} {str(r['fell']):>6s} {tf:>7s} "
               f"{r['max_abs_pitch_deg']:7.1f} {r['max_wheel_slip_mps']:7.3f} "
               f"{r['final_position_m']:7.2f}  {paper}")
-    print(f"simulation {sim_seconds:.1f} s (compile included), total {time.time() - started:.1f} s; "
-          f"wrote {args.out}")
+    if realistic:
+        print(f"\nrealistic sensors ({args.trials} seeded trials per cell): survival [Wilson 95 %]")
+        print(f"{'scenario':13s} " + " ".join(f"{m:>22s}" for m in reproduce.CONTROLLERS))
+        for name in SCENARIOS:
+            cells = {r["controller"]: r for r in realistic if r["scenario"] == name}
+            print(f"{name:13s} " + " ".join(
+                f"{cells[m]['survival']:6.3f} [{cells[m]['survival_ci95'][0]:.2f}, "
+                f"{cells[m]['survival_ci95'][1]:.2f}]" for m in reproduce.CONTROLLERS))
+    print(f"simulation {sim_seconds:.1f} s (compile included), realistic trials "
+          f"{realistic_seconds:.1f} s, total {time.time() - started:.1f} s; wrote {args.out}")
 
 
 if __name__ == "__main__":

@@ -101,7 +101,7 @@ def test_save_load_round_trip(tmp_path):
         paper_controller("mtte"), {"source": "test", "seed": 3, "loss": 0.25}).to_dict())
     path = ctrl.save(tmp_path / "frozen_controller.json")
     doc = json.loads(path.read_text())
-    assert doc["schema"] == "twipjax.frozen_controller" and doc["version"] == 2
+    assert doc["schema"] == "twipjax.frozen_controller" and doc["version"] == 3
     assert doc["provenance"]["seed"] == 3 and doc["mode"] == "mtte"
     again = FrozenController.load(path)
     assert again.config == ctrl.config
@@ -113,7 +113,12 @@ def _doc():
 
 
 @pytest.mark.parametrize("mutate,field", [
-    (lambda d: d.update(version=3), "version"),
+    (lambda d: d.update(version=4), "version"),
+    (lambda d: d["signal_processing"].update(wheel_rate_source="magic"),
+     "signal_processing.wheel_rate_source"),
+    (lambda d: d["signal_processing"].update(encoder_period_rad=-1.0),
+     "signal_processing.encoder_period_rad"),
+    (lambda d: d["signal_processing"].pop("encoder_period_rad"), "signal_processing.encoder_period_rad"),
     (lambda d: d.pop("switching"), "switching"),
     (lambda d: d["switching"].update(release_ratio=0.0), "switching.release_ratio"),
     (lambda d: d["switching"].update(release_ratio=1.2), "switching.release_ratio"),
@@ -151,9 +156,12 @@ def test_version_1_files_load_as_the_plain_switch(tmp_path):
     doc["version"] = 1
     doc.pop("switching")
     doc["robot"].pop("g")
+    for k in ("wheel_rate_source", "encoder_period_rad"):
+        doc["signal_processing"].pop(k)
     old = FrozenController.from_dict(doc)
     assert old.config.switching == FrozenController.paper().config.switching
     assert old.config.robot["g"] == 9.81
+    assert old.config.wheel_rate_source == "pitch_difference"  # the law v1 files were frozen with
     doc["switching"] = _doc()["switching"]  # a v2 section in a v1 file is refused
     with pytest.raises(ValueError, match="switching"):
         FrozenController.from_dict(doc)
@@ -193,3 +201,23 @@ def test_frozen_config_defaults_match_the_jax_controller():
     assert (a.eta_threshold, a.alpha, a.mtt_slew_rate, a.dt) == (b.eta_threshold, b.alpha,
                                                                  b.mtt_slew_rate, b.dt)
     FrozenConfig.from_dict(a.to_dict())
+
+
+def test_version_2_files_keep_their_pitch_difference_law():
+    doc = _doc()
+    doc["version"] = 2
+    with pytest.raises(ValueError, match=r"signal_processing\.encoder_period_rad': unknown"):
+        FrozenController.from_dict(doc)  # a v3 field in a v2 file is refused
+    for k in ("wheel_rate_source", "encoder_period_rad"):
+        doc["signal_processing"].pop(k)
+    old = FrozenController.from_dict(doc)
+    assert old.config.wheel_rate_source == "pitch_difference"
+    assert FrozenController.paper().config.wheel_rate_source == "gyro"  # the new default
+    # The two laws differ exactly by how the pitch reaches ω: feed a pitch that moves while the
+    # gyro reads 0. The gyro law sees no wheel motion; the pitch-difference law sees Δθ / dt.
+    new = FrozenController.paper()
+    for ctrl in (old, new):
+        ctrl.step(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -9.81, 0.0, 0.0)
+        ctrl.step(0.0, 0.0, 0.0, 0.0, 0.001, 0.0, 0.0, 0.0, -9.81, 0.0, 0.0)
+    assert new.last_info["v_wheel"] == 0.0
+    assert old.last_info["v_wheel"] == pytest.approx(P.r * 0.001 / 1e-3, rel=1e-12)

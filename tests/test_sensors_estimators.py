@@ -11,12 +11,16 @@ from twipjax.dynamics.sensors import (
     delay,
     ideal_measurement,
     imu_acceleration,
+    init_history,
+    init_sensor_state,
     measure,
+    push_history,
     quantize,
     realistic_sensors,
 )
 
 P = paper_robot()
+DT = 1e-3
 
 
 def random_kinematics(key, vertical=True):
@@ -69,19 +73,96 @@ def test_encoders_are_relative_and_quantised(key):
 def test_noise_comes_from_the_key_and_delay_picks_previous(key):
     kin = random_kinematics(key)
     cfg = realistic_sensors()
-    a, b = measure(kin, P, cfg, key), measure(kin, P, cfg, key)
-    c = measure(kin, P, cfg, jax.random.fold_in(key, 1))
+    st = init_sensor_state(kin, cfg)
+    (a, _), (b, _) = measure(kin, P, cfg, key, st, DT), measure(kin, P, cfg, key, st, DT)
+    c, _ = measure(kin, P, cfg, jax.random.fold_in(key, 1), st, DT)
     assert all(np.array_equal(x, y) for x, y in zip(a, b))
     assert not np.array_equal(a.imu_acc, c.imu_acc)
-    ideal = measure(kin, P, IDEAL_SENSORS, key)
-    np.testing.assert_allclose(ideal.imu_acc, ideal_measurement(kin, P).imu_acc)
-    d = delay(a, c, cfg)  # every flag is 1 in the realistic set
+    ideal, _ = measure(kin, P, IDEAL_SENSORS, key, init_sensor_state(kin, IDEAL_SENSORS), DT)
+    for x, y in zip(ideal, ideal_measurement(kin, P)):
+        np.testing.assert_allclose(x, y, atol=1e-15)
+    # The delay line: newest first; each group delivers its own number of periods back.
+    history = push_history(push_history(init_history(a), c), b)  # b newest, then c, then a
+    d = delay(history, cfg)  # every delay is 1 period in the realistic set
     assert all(np.array_equal(x, y) for x, y in zip(d, c))
-    d0 = delay(a, c, IDEAL_SENSORS)
-    assert all(np.array_equal(x, y) for x, y in zip(d0, a))
-    biased = measure(kin, P, IDEAL_SENSORS._replace(gyro_bias=0.01, torque_bias=0.5), key)
+    assert all(np.array_equal(x, y) for x, y in zip(delay(history, IDEAL_SENSORS), b))
+    mixed = delay(history, IDEAL_SENSORS._replace(imu_delay=2.0, encoder_delay=3.0, torque_delay=0.0))
+    np.testing.assert_array_equal(mixed.pitch, a.pitch)
+    np.testing.assert_array_equal(mixed.encoder, a.encoder)  # 3 back: the initial copies of a
+    np.testing.assert_array_equal(mixed.motor_torque, b.motor_torque)
+    biased, _ = measure(kin, P, IDEAL_SENSORS._replace(gyro_bias=0.01, torque_bias=0.5), key,
+                        init_sensor_state(kin, IDEAL_SENSORS._replace(gyro_bias=0.01)), DT)
     assert float(biased.pitch_rate - kin.pitch_rate) == pytest.approx(0.01)
     np.testing.assert_allclose(biased.motor_torque - kin.wheel_torque, 0.5)
+
+
+def _standstill(pitch=0.0):
+    zero = jnp.zeros(())
+    kin = PlantKinematics(
+        x=zero, y=zero, yaw=zero, v=zero, chassis_acc=zero, vertical_acc=zero, pitch=zero + pitch,
+        pitch_rate=zero, pitch_acc=zero, yaw_rate=zero, wheel_angle=jnp.zeros(2),
+        wheel_rate=jnp.zeros(2), wheel_torque=jnp.zeros(2), airborne=False, imu_acc=jnp.zeros(2))
+    return kin._replace(imu_acc=imu_acceleration(kin.pitch, 0.0, 0.0, 0.0, 0.0, P.l_imu, P.g))
+
+
+def _filter_run(cfg, n, key, kin):
+    def body(state, k):
+        m, state = measure(kin, P, cfg, jax.random.fold_in(key, k), state, DT)
+        return state, m.pitch - kin.pitch
+
+    return jax.jit(lambda: jax.lax.scan(body, init_sensor_state(kin, cfg), jnp.arange(n))[1])()
+
+
+def test_complementary_filter_pitch_error_statistics(key):
+    """The documented AR(1) statistics of :func:`attitude_filter` at standstill."""
+    tau, sg, sa = 0.05, 0.02, 0.2
+    cfg = IDEAL_SENSORS._replace(attitude_time_constant=tau, gyro_noise=sg, accel_noise=sa)
+    err = np.asarray(_filter_run(cfg, 200_000, key, _standstill()))[2000:]
+    gamma = tau / (tau + DT)
+    var = (gamma**2 * DT**2 * sg**2 + (1 - gamma) ** 2 * sa**2 / P.g**2) / (1 - gamma**2)
+    assert abs(err.mean()) < 5 * np.sqrt(var * (1 + gamma) / (1 - gamma) / err.size)
+    assert err.var() == pytest.approx(var, rel=0.05)
+    lag1 = np.corrcoef(err[:-1], err[1:])[0, 1]
+    assert lag1 == pytest.approx(gamma, abs=0.005)  # coloured: white noise would give 0
+    assert lag1 > 0.9
+    # A constant gyro bias b is integrated over the filter's memory: mean error b τ_a.
+    b = 0.01
+    cfg_b = IDEAL_SENSORS._replace(attitude_time_constant=tau, gyro_bias=b)
+    err_b = np.asarray(_filter_run(cfg_b, 2000, key, _standstill(0.05)))
+    assert err_b[-1] == pytest.approx(b * tau, rel=1e-3)
+    # Forward chassis acceleration tilts the specific force back: −atan(V̇ / g) in steady state.
+    zero = jnp.zeros(())
+    acc = _standstill()._replace(chassis_acc=zero + 1.0)
+    acc = acc._replace(imu_acc=imu_acceleration(zero, zero, zero, acc.chassis_acc, zero, P.l_imu, P.g))
+    err_a = np.asarray(_filter_run(IDEAL_SENSORS._replace(attitude_time_constant=tau), 2000, key, acc))
+    assert err_a[-1] == pytest.approx(-np.arctan(1.0 / P.g), rel=1e-6)  # reads as leaning back
+
+
+def test_gyro_bias_walks_with_the_documented_spread(key):
+    walk = 0.01
+    cfg = IDEAL_SENSORS._replace(gyro_bias_walk=walk)
+    kin = _standstill()
+
+    def final_bias(k):
+        def body(state, i):
+            _, state = measure(kin, P, cfg, jax.random.fold_in(k, i), state, DT)
+            return state, None
+        return jax.lax.scan(body, init_sensor_state(kin, cfg), jnp.arange(1000))[0].gyro_bias
+
+    b = np.asarray(jax.jit(jax.vmap(final_bias))(jax.random.split(key, 400)))
+    assert b.std() == pytest.approx(walk * np.sqrt(1000 * DT), rel=0.1)  # σ √t after t = 1 s
+
+
+def test_encoders_wrap_and_torque_is_quantised(key):
+    kin = random_kinematics(key)._replace(wheel_angle=jnp.array([20.0, -20.0]), pitch=jnp.zeros(()))
+    cfg = IDEAL_SENSORS._replace(encoder_period=2 * np.pi, torque_resolution=0.25)
+    m, _ = measure(kin, P, cfg, key, init_sensor_state(kin, cfg), DT)
+    np.testing.assert_allclose(m.encoder, np.mod([20.0, -20.0], 2 * np.pi), atol=1e-12)
+    assert np.all((np.asarray(m.encoder) >= 0) & (np.asarray(m.encoder) < 2 * np.pi))
+    np.testing.assert_allclose(m.motor_torque, [1.0, -2.0])  # on the grid already
+    kin = kin._replace(wheel_torque=jnp.array([1.1, -2.2]))
+    m, _ = measure(kin, P, cfg, key, init_sensor_state(kin, cfg), DT)
+    np.testing.assert_allclose(m.motor_torque, [1.0, -2.25])
 
 
 def test_slip_ratio_eq_4():
@@ -127,3 +208,24 @@ def test_eq_12_by_hand(key):
 def test_slip_indicator_eq_6():
     eta = est.slip_indicator(1.0, jnp.array([1.0 / P.r, 0.0]), P.r, P.wheel_acc_max)
     np.testing.assert_allclose(eta, [0.0, 1.0 / (P.r * P.wheel_acc_max)])
+
+
+def test_accelerometer_tilt_is_atan2_of_the_specific_force():
+    """At rest a physical accelerometer reads f = (−g sinθ, g cosθ); the series form is atan2."""
+    from twipjax.dynamics.sensors import accelerometer_pitch, specific_force_from_eq7
+
+    th = np.linspace(-np.pi / 2, np.pi / 2, 2001)
+    a = jax.vmap(lambda t: imu_acceleration(t, 0.0, 0.0, 0.0, 0.0, P.l_imu, P.g))(th)
+    f = jax.vmap(lambda x, t: specific_force_from_eq7(x, t, P.g))(a, th)
+    np.testing.assert_allclose(f[:, 0], -P.g * np.sin(th), atol=1e-12)
+    np.testing.assert_allclose(f[:, 1], P.g * np.cos(th), atol=1e-12)
+    got = np.asarray(jax.vmap(accelerometer_pitch)(f))
+    within = np.abs(th) <= np.radians(50)
+    assert np.abs(got - th)[within].max() < 1e-11
+    assert np.abs(got - th).max() < 1e-7
+    # an arbitrary magnitude (the tilt is a direction) and the atan2 of any reading
+    rng = np.random.default_rng(0)
+    fx, fz = rng.normal(size=500), np.abs(rng.normal(size=500)) + 0.5
+    np.testing.assert_allclose(jax.vmap(accelerometer_pitch)(jnp.stack([fx, fz], 1)),
+                               np.arctan2(-fx, fz), atol=1e-7)
+    assert float(accelerometer_pitch(jnp.zeros(2))) == 0.0  # free fall: bounded

@@ -8,8 +8,9 @@ tuning run picks a backend by name and nothing else changes.
 Each period ``k`` (``dt = controller.dt``, default 1 ms):
 
 1. the sensors read the plant after step ``k−1`` (:func:`twipjax.dynamics.sensors.measure`, noise
-   from ``fold_in(key, k)``, so results do not depend on batch or chunk sizes), with each sensor's
-   optional one-sample delay;
+   from ``fold_in(key, k)``, so results do not depend on batch or chunk sizes; the attitude filter
+   and the gyro bias walk carry their memory), through each sensor's delay line (0 to
+   ``MAX_DELAY`` periods);
 2. the controller computes the wheel torques;
 3. the plant advances by ``dt`` (in ``substeps`` equal sub-steps with the torque held).
 
@@ -42,7 +43,10 @@ from twipjax.dynamics.sensors import (
     SensorConfig,
     delay,
     ideal_measurement,
+    init_history,
+    init_sensor_state,
     measure,
+    push_history,
 )
 from twipjax.dynamics.surface import Surface
 
@@ -132,6 +136,9 @@ def _closed_loop(plant_name, initial_state, robot, surface, controller, sensors,
     kin0 = plant.kinematics(initial_state, initial_state, zeros2, jnp.ones(()), robot, dt)
     meas0 = ideal_measurement(kin0, robot)
     ctrl0 = init_state(meas0, controller, kin0.wheel_rate)
+    # Perfect sensors need neither a delay line nor sensor memory (a static choice).
+    sensors0 = None if noiseless else init_sensor_state(kin0, sensors)
+    history0 = meas0 if noiseless else init_history(meas0)
 
     def plant_step(state, torques):
         normal = jnp.zeros(())
@@ -144,9 +151,9 @@ def _closed_loop(plant_name, initial_state, robot, surface, controller, sensors,
         return state, normal, mu_k
 
     def step(carry, inputs):
-        state, ctrl, meas, meas_prev, stopped = carry
+        state, ctrl, sensor_state, history, stopped = carry
         k, ref = inputs
-        delivered = delay(meas, meas_prev, sensors)
+        delivered = history if noiseless else delay(history, sensors)
         torques, ctrl, info = controller_step(ctrl, delivered, ref, controller)
         torques = jnp.where(stopped, 0.0, torques)
         new, normal, mu_k = plant_step(state, torques)
@@ -155,9 +162,11 @@ def _closed_loop(plant_name, initial_state, robot, surface, controller, sensors,
         new = jax.tree.map(lambda a, b: jnp.where(hold, a, b), state, new)
         kin = plant.kinematics(state, new, torques, normal, robot, dt)
         if noiseless:  # a static choice: perfect sensors draw no random numbers
-            meas_new = ideal_measurement(kin, robot)
+            history = ideal_measurement(kin, robot)
         else:
-            meas_new = measure(kin, robot, sensors, jax.random.fold_in(key, k))
+            meas_new, sensor_state = measure(kin, robot, sensors, jax.random.fold_in(key, k),
+                                             sensor_state, dt)
+            history = push_history(history, meas_new)
         stopped = stopped | ~finite | (jnp.abs(kin.pitch) > fall_angle)
         row = Trajectory(
             t=(k + 1) * dt, x=kin.x, y=kin.y, yaw=kin.yaw, v=kin.v, pitch=kin.pitch,
@@ -165,9 +174,9 @@ def _closed_loop(plant_name, initial_state, robot, surface, controller, sensors,
             torque=kin.wheel_torque, normal_force=normal, mu_k=mu_k, v_ref=ref.v_ref,
             yaw_rate_ref=ref.yaw_rate_ref, fallen=stopped, info=info, measurement=delivered,
         )
-        return (new, ctrl, meas_new, meas, stopped), (row, ~finite)
+        return (new, ctrl, sensor_state, history, stopped), (row, ~finite)
 
-    carry0 = (initial_state, ctrl0, meas0, meas0, jnp.zeros((), bool))
+    carry0 = (initial_state, ctrl0, sensors0, history0, jnp.zeros((), bool))
     return carry0, step
 
 

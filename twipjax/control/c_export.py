@@ -8,8 +8,9 @@ operation (a test compiles it and checks it against the Python runtime to 1e-9):
     twip_reset(&s, 0.0, 0.0);                 /* initial wheel rates, rad/s */
     ... fill in ... ;  twip_step(&s, &in, &out);   /* out.torque[0..1]: left, right, N·m */
 
-``out.fault`` is 0, or latched until ``twip_reset``: 1 non-finite input, 2 pitch beyond the fall
-angle, 3 encoder jump. This module only renders text; it does no I/O and does not import JAX.
+``out.fault`` is 0, or latched until ``twip_reset``: 1 non-finite input (or wheel rate), 2 pitch
+beyond the fall angle, 3 encoder jump (a reconstructed wheel speed above ``max_wheel_speed``;
+an encoder wrap is unwrapped first). This module only renders text; it does no I/O and does not import JAX.
 """
 
 from __future__ import annotations
@@ -53,6 +54,8 @@ def c_header(config: FrozenConfig) -> str:
         "TWIP_DEMAND_GAIN": sw["demand_gain"],
         "TWIP_RELEASE_RATIO": sw["release_ratio"],
         "TWIP_BLEND_WIDTH": sw["blend_width"],
+        "TWIP_WHEEL_RATE_FROM_GYRO": 1.0 if config.wheel_rate_source == "gyro" else 0.0,
+        "TWIP_ENCODER_PERIOD": config.encoder_period,
     }
     lines = "\n".join(f"static const double {name} = {_c(v)};" for name, v in consts.items())
     prov = config.provenance
@@ -62,6 +65,11 @@ def c_header(config: FrozenConfig) -> str:
  * Header-only C99, no heap, math.h only. Units: m, s, rad, N*m. Pitch forward lean positive;
  * wheel angles (encoder, relative to the body) and torques positive rolling forward; yaw
  * counter-clockwise from above positive; IMU accelerations in the paper's eq. (7) convention.
+ * Wheel rate: {'encoder increment / dt + gyro pitch rate' if config.wheel_rate_source == 'gyro'
+               else '(encoder increment + pitch increment) / dt'}; encoder increments unwrapped
+ * modulo TWIP_ENCODER_PERIOD rad (0: none), so an encoder that wraps never trips fault 3.
+ * The inputs are documented field by field in twip_inputs below and, at length, in
+ * twipjax.control.frozen.FrozenController.step.
  */
 #ifndef TWIP_CONTROLLER_H
 #define TWIP_CONTROLLER_H
@@ -77,17 +85,18 @@ def c_header(config: FrozenConfig) -> str:
 typedef struct {{
     int started, fault;
     double init_rate[2];
-    double angle[2], rate[2], wheel_acc[2];
+    double enc[2], pitch, rate[2], wheel_acc[2];   /* last encoder and pitch readings */
     double pitch_rate, pitch_acc, chassis_acc, vel_int, yaw_int;
     double indicator, gate, friction;   /* switch memory: filtered eta, last gate, mu estimate */
 }} twip_state;
 
 typedef struct {{
     double v_ref, yaw_rate_ref;          /* m/s, rad/s */
-    double wheel_angle[2];               /* encoder angles (left, right), rad */
-    double pitch, pitch_rate, yaw_rate;  /* rad, rad/s, rad/s */
-    double imu_ax, imu_az;               /* m/s^2, eq. (7) convention */
-    double torque[2];                    /* measured motor torques, N*m */
+    double wheel_angle[2];               /* encoders (left, right), rad, RELATIVE to the body
+                                            (phi_i - theta), may wrap modulo TWIP_ENCODER_PERIOD */
+    double pitch, pitch_rate, yaw_rate;  /* rad (forward lean +), rad/s (gyro), rad/s (CCW +) */
+    double imu_ax, imu_az;               /* m/s^2, eq. (7): upright at rest ax = 0, az = -g */
+    double torque[2];                    /* measured motor torques of the last command, N*m */
 }} twip_inputs;
 
 typedef struct {{
@@ -104,9 +113,15 @@ static inline double twip_sat_(double x) {{
     return y < TWIP_TORQUE_LIMIT ? y : TWIP_TORQUE_LIMIT;
 }}
 
+static inline double twip_unwrap_(double d) {{
+    if (TWIP_ENCODER_PERIOD > 0.0) return d - TWIP_ENCODER_PERIOD * floor(d / TWIP_ENCODER_PERIOD + 0.5);
+    return d;
+}}
+
 static inline void twip_reset(twip_state *s, double rate_left, double rate_right) {{
     int i;
-    for (i = 0; i < 2; ++i) s->angle[i] = s->rate[i] = s->wheel_acc[i] = 0.0;
+    for (i = 0; i < 2; ++i) s->enc[i] = s->rate[i] = s->wheel_acc[i] = 0.0;
+    s->pitch = 0.0;
     s->pitch_rate = s->pitch_acc = s->chassis_acc = s->vel_int = s->yaw_int = 0.0;
     s->indicator = s->gate = s->friction = 0.0;
     s->started = 0;
@@ -124,7 +139,7 @@ static inline void twip_trip_(twip_state *s, twip_outputs *out, int code) {{
 }}
 
 static inline void twip_step(twip_state *s, const twip_inputs *in, twip_outputs *out) {{
-    double angle[2], rate[2], wacc[2], eta[2];
+    double d_enc[2], rate[2], wacc[2], eta[2];
     double pacc_raw, pacc, sn, co, vdot_raw, cacc, norm, v_wheel, e_v, vel_int, u_pitch, u_vel_cmd;
     double e_yaw, yaw_int, u_yaw, force, pendulum, tau_max, gate, limited_input, bound, clipped;
     double limited, tau, indicator, friction, demand, threshold, normal;
@@ -137,21 +152,24 @@ static inline void twip_step(twip_state *s, const twip_inputs *in, twip_outputs 
     if (fabs(in->pitch) > TWIP_FALL_ANGLE) {{ twip_trip_(s, out, 2); return; }}
     if (!s->started) {{
         for (i = 0; i < 2; ++i) {{
-            s->angle[i] = in->wheel_angle[i] + in->pitch - TWIP_DT * s->init_rate[i];
+            s->enc[i] = in->wheel_angle[i] - TWIP_DT * (s->init_rate[i] - in->pitch_rate);
             s->rate[i] = s->init_rate[i];
             s->wheel_acc[i] = 0.0;
         }}
+        s->pitch = in->pitch - TWIP_DT * in->pitch_rate;
         s->pitch_rate = in->pitch_rate;
         s->pitch_acc = s->chassis_acc = s->vel_int = s->yaw_int = 0.0;
         s->indicator = s->gate = s->friction = 0.0;
         s->started = 1;
     }}
     for (i = 0; i < 2; ++i) {{
-        angle[i] = in->wheel_angle[i] + in->pitch;
-        if (fabs(angle[i] - s->angle[i]) > TWIP_MAX_STEP) {{ twip_trip_(s, out, 3); return; }}
+        d_enc[i] = twip_unwrap_(in->wheel_angle[i] - s->enc[i]);
+        if (TWIP_WHEEL_RATE_FROM_GYRO > 0.0) rate[i] = d_enc[i] / TWIP_DT + in->pitch_rate;
+        else rate[i] = (d_enc[i] + (in->pitch - s->pitch)) / TWIP_DT;
+        if (!isfinite(rate[i])) {{ twip_trip_(s, out, 1); return; }}
+        if (fabs(rate[i]) * TWIP_DT > TWIP_MAX_STEP) {{ twip_trip_(s, out, 3); return; }}
     }}
     for (i = 0; i < 2; ++i) {{
-        rate[i] = (angle[i] - s->angle[i]) / TWIP_DT;
         wacc[i] = s->wheel_acc[i] + TWIP_BETA * ((rate[i] - s->rate[i]) / TWIP_DT - s->wheel_acc[i]);
     }}
     pacc_raw = (in->pitch_rate - s->pitch_rate) / TWIP_DT;
@@ -232,10 +250,11 @@ static inline void twip_step(twip_state *s, const twip_inputs *in, twip_outputs 
     out->friction_estimate = friction;
     out->fault = 0;
     for (i = 0; i < 2; ++i) {{
-        s->angle[i] = angle[i];
+        s->enc[i] = in->wheel_angle[i];
         s->rate[i] = rate[i];
         s->wheel_acc[i] = wacc[i];
     }}
+    s->pitch = in->pitch;
     s->pitch_rate = in->pitch_rate;
     s->pitch_acc = pacc;
     s->chassis_acc = cacc;

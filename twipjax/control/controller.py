@@ -50,8 +50,13 @@ non-smooth law; every chattering-free variant is the same law with other
 For ``pid`` the gate is 0 and for ``mtte`` it is 1 (applied to the *total* input); ``mode`` is a
 traced integer, so the three controllers can be ``vmap``-ed.
 
-Signal processing (per control period dt): the absolute wheel angle is encoder + pitch; ω and ω̇
-are backward differences of it; θ̈ is the backward difference of the gyro; V̇ inverts eq. (7) with
+Signal processing (per control period dt): the encoders read each wheel's angle relative to the
+body, φ_rel = φ − θ, possibly wrapped; their increment Δφ_rel is unwrapped modulo
+``encoder_period`` (2π by default, :func:`unwrap_increment`). The absolute wheel rate is
+``ω = Δφ_rel / dt + θ̇_gyro`` (``wheel_rate_source = "gyro"``, the default), or the earlier
+``ω = (Δφ_rel + Δθ) / dt`` (``"pitch_difference"``, which differentiates the attitude angle and so
+amplifies its noise by 1/dt per difference); ω̇ is the backward difference of ω (for ``gyro``,
+``Δ²φ_rel / dt² + Δθ̇ / dt``); θ̈ is the backward difference of the gyro; V̇ inverts eq. (7) with
 the raw θ̈. ω̇, θ̈ and V̇ then pass through the same first-order low-pass filter (time constant
 ``filter_time_constant``; 0 = none), so that η compares V̇ and rω̇ with equal lag. The MTT uses the
 *measured* motor torque of the last period in eq. (10) (the torque that produced the measured
@@ -82,6 +87,7 @@ import numpy as np
 from twipjax.control import estimators as est
 from twipjax.control.defaults import (  # noqa: F401  (re-exported)
     CONTROL_PERIOD,
+    ENCODER_PERIOD,
     MODES,
     MTT_SLEW_RATE,
     PAPER_ALPHA,
@@ -89,6 +95,7 @@ from twipjax.control.defaults import (  # noqa: F401  (re-exported)
     PAPER_GAINS,
     PAPER_YAW_GAINS,
     PLAIN_SWITCHING,
+    WHEEL_RATE_SOURCES,
 )
 from twipjax.dynamics.params import RobotParams, paper_robot, validate_robot
 from twipjax.dynamics.sensors import Measurement
@@ -131,6 +138,8 @@ class ControllerParams(NamedTuple):
     mode: Any  # () int, MODES[name]
     model: RobotParams  # nominal robot model used by the estimators
     switching: SwitchingParams = PLAIN_SWITCH  # the proposed limiter's switch
+    wheel_rate_source: Any = WHEEL_RATE_SOURCES["gyro"]  # () int, WHEEL_RATE_SOURCES[name]
+    encoder_period: Any = ENCODER_PERIOD  # () rad, encoder wrap period (0: none)
 
 
 class Reference(NamedTuple):
@@ -143,7 +152,8 @@ class Reference(NamedTuple):
 class ControllerState(NamedTuple):
     """Memory of the controller between periods."""
 
-    wheel_angle: Any  # (2,) rad, last absolute wheel angle
+    encoder: Any  # (2,) rad, last raw encoder reading (relative to the body, possibly wrapped)
+    pitch: Any  # () rad, last attitude pitch (used by ``pitch_difference`` only)
     wheel_rate: Any  # (2,) rad/s, last wheel rate
     wheel_acc: Any  # (2,) rad/s², filtered
     pitch_rate: Any  # () rad/s, last gyro pitch rate
@@ -256,10 +266,27 @@ def validate_controller(params: ControllerParams) -> ControllerParams:
         mode = MODES[mode]
     if int(mode) not in MODES.values() or float(mode) != int(mode):
         raise ValueError(f"controller field 'mode': expected one of {MODES}, got {mode!r}")
+    source = params.wheel_rate_source
+    if isinstance(source, str):
+        if source not in WHEEL_RATE_SOURCES:
+            raise ValueError(f"controller field 'wheel_rate_source': unknown source {source!r}; "
+                             f"expected one of {sorted(WHEEL_RATE_SOURCES)}")
+        source = WHEEL_RATE_SOURCES[source]
+    try:
+        source = float(np.asarray(source, dtype=float))
+    except (TypeError, ValueError):
+        source = math.nan
+    if source not in WHEEL_RATE_SOURCES.values():
+        raise ValueError(f"controller field 'wheel_rate_source': expected one of "
+                         f"{WHEEL_RATE_SOURCES}, got {params.wheel_rate_source!r}")
+    period = scalar("encoder_period")
+    if period < 0:
+        raise ValueError(f"controller field 'encoder_period': must be >= 0 rad, got {period}")
     return ControllerParams(
         gains=gains, yaw_gains=yaw, eta_threshold=eta, alpha=alpha, temperature=temperature,
         filter_time_constant=tau_f, mtt_slew_rate=slew, dt=dt, mode=int(mode),
-        model=validate_robot(params.model), switching=switching,
+        model=validate_robot(params.model), switching=switching, wheel_rate_source=int(source),
+        encoder_period=period,
     )
 
 
@@ -304,16 +331,22 @@ def params_from_frozen(config, model: RobotParams | None = None) -> ControllerPa
         filter_time_constant=config.filter_time_constant, mtt_slew_rate=config.mtt_slew_rate,
         dt=config.dt, mode=MODES[config.mode], model=rob,
         switching=SwitchingParams(**config.switching),
+        wheel_rate_source=WHEEL_RATE_SOURCES[config.wheel_rate_source],
+        encoder_period=config.encoder_period,
     ))
 
 
 def init_state(measurement: Measurement, params: ControllerParams, wheel_rate=(0.0, 0.0)):
-    """Controller memory before the first period; ``wheel_rate`` (rad/s) is the known initial ω."""
+    """Controller memory before the first period; ``wheel_rate`` (rad/s) is the known initial ω.
+
+    The remembered encoder and pitch are set one period back along the measured rates, so the
+    first period reconstructs ω = ``wheel_rate`` with either ``wheel_rate_source``.
+    """
     wheel_rate = jnp.asarray(wheel_rate, dtype=jnp.result_type(float)) + jnp.zeros(2)
-    angle = measurement.encoder + measurement.pitch
     zero = jnp.zeros(())
     return ControllerState(
-        wheel_angle=angle - params.dt * wheel_rate,
+        encoder=measurement.encoder - params.dt * (wheel_rate - measurement.pitch_rate),
+        pitch=measurement.pitch - params.dt * measurement.pitch_rate,
         wheel_rate=wheel_rate,
         wheel_acc=jnp.zeros(2),
         pitch_rate=measurement.pitch_rate,
@@ -326,6 +359,28 @@ def init_state(measurement: Measurement, params: ControllerParams, wheel_rate=(0
         gate=zero,
         friction_estimate=zero,
     )
+
+
+def unwrap_increment(delta, period):
+    """``delta − P·floor(delta / P + 1/2)``: an encoder increment unwrapped into [−P/2, P/2).
+
+    ``period`` P (rad) 0 leaves ``delta`` as it is. The gradient is 1 (floor is piecewise constant).
+    """
+    safe = jnp.where(period > 0, period, 1.0)
+    return jnp.where(period > 0, delta - safe * jnp.floor(delta / safe + 0.5), delta)
+
+
+def wheel_rate_estimate(encoder, pitch, pitch_rate, state: ControllerState, params: ControllerParams):
+    """(2,) absolute wheel rate ω (rad/s) from the relative encoders (module docstring).
+
+    ``gyro``: ``Δφ_rel / dt + θ̇_gyro``; ``pitch_difference``: ``(Δφ_rel + Δθ) / dt``. ``Δφ_rel`` is
+    unwrapped modulo ``params.encoder_period``.
+    """
+    d_enc = unwrap_increment(encoder - state.encoder, params.encoder_period)
+    from_gyro = d_enc / params.dt + pitch_rate
+    from_pitch = (d_enc + (pitch - state.pitch)) / params.dt
+    return jnp.where(jnp.asarray(params.wheel_rate_source) == WHEEL_RATE_SOURCES["gyro"],
+                     from_gyro, from_pitch)
 
 
 def switching_threshold(friction_estimate, demand, params: ControllerParams):
@@ -380,8 +435,8 @@ def controller_step(state: ControllerState, measurement: Measurement, reference:
     model, dt = params.model, params.dt
     beta = dt / (params.filter_time_constant + dt)
 
-    angle = measurement.encoder + measurement.pitch
-    wheel_rate = (angle - state.wheel_angle) / dt
+    wheel_rate = wheel_rate_estimate(measurement.encoder, measurement.pitch, measurement.pitch_rate,
+                                     state, params)
     wheel_acc = state.wheel_acc + beta * ((wheel_rate - state.wheel_rate) / dt - state.wheel_acc)
     pitch_acc_raw = (measurement.pitch_rate - state.pitch_rate) / dt
     pitch_acc = state.pitch_acc + beta * (pitch_acc_raw - state.pitch_acc)
@@ -428,7 +483,7 @@ def controller_step(state: ControllerState, measurement: Measurement, reference:
         state.slip_observer, jnp.mean(wheel_rate), jnp.mean(wheel_acc), torque_meas,
         model.m_body + 2.0 * model.m_wheel, 2.0 * model.J_wheel, model.r)
     new_state = ControllerState(
-        wheel_angle=angle, wheel_rate=wheel_rate, wheel_acc=wheel_acc,
+        encoder=measurement.encoder, pitch=measurement.pitch, wheel_rate=wheel_rate, wheel_acc=wheel_acc,
         pitch_rate=measurement.pitch_rate, pitch_acc=pitch_acc, chassis_acc=chassis_acc,
         vel_integral=vel_integral, yaw_integral=yaw_integral, slip_observer=slip_observer,
         indicator=indicator, gate=gate, friction_estimate=friction_estimate,

@@ -24,3 +24,17 @@ frozen file's ``switching`` section (no hysteresis, no indicator filter, no blen
 
 FALL_ANGLE_DEG = 50.0
 """The paper's cut-off: the robot has fallen (and the battery is cut) beyond this pitch."""
+
+WHEEL_RATE_SOURCES = {"gyro": 0, "pitch_difference": 1}
+"""How the controller reconstructs the absolute wheel rate ω from the relative encoders:
+
+* ``gyro`` (default): ``ω = Δφ_rel / dt + θ̇_gyro``. The pitch *angle* never enters ω or ω̇, so
+  attitude noise is not differentiated (ω̇ = Δ²φ_rel / dt² + Δθ̇_gyro / dt).
+* ``pitch_difference`` (the earlier twipjax law, kept as an option): ``ω = (Δφ_rel + Δθ) / dt``;
+  white pitch noise σ reaches ω̇ as ≈ 2.4 σ / dt² (≈ 2400 rad/s² at σ = 1 mrad, dt = 1 ms).
+"""
+
+ENCODER_PERIOD = 6.283185307179586
+"""rad: the controller unwraps encoder increments modulo this period (2π: an absolute encoder that
+wraps every revolution, and any counter that overflows after a whole number of revolutions; 0: no
+unwrapping). Valid while the wheel turns by less than half a period per control period."""

@@ -9,20 +9,26 @@ Units and signs (as the JAX controller): m, s, rad, N·m; pitch forward lean pos
 and torques positive rolling/driving forward; yaw counter-clockwise seen from above positive; IMU
 accelerations in the eq. (7) convention (upright at rest ``ax = 0``, ``az = −g``).
 
-Safety: a NaN or inf input, an encoder jump larger than ``max_wheel_speed · dt``, or a pitch beyond
+Every input's convention (relative encoders that may wrap, the eq.-(7) IMU, signs, units) is in
+:meth:`FrozenController.step`'s docstring: read it before wiring a robot.
+
+Safety: a NaN or inf input, a reconstructed wheel speed above ``max_wheel_speed`` (an encoder
+jump; a wrap of the encoder is unwrapped first and never trips it), or a pitch beyond
 ``fall_angle_deg`` latches a fault; from then on ``step`` returns zero torque until ``reset()``.
 Nothing in the law divides by the wheel speed.
 
-File format (``frozen_controller.json``, schema ``twipjax.frozen_controller`` version 2)::
+File format (``frozen_controller.json``, schema ``twipjax.frozen_controller`` version 3)::
 
-    {"schema": "twipjax.frozen_controller", "version": 1,
+    {"schema": "twipjax.frozen_controller", "version": 3,
      "mode": "pid" | "mtte" | "proposed", "control_period_s": 0.001,
      "gains": {"K_P_theta", "K_D_theta", "K_P_v", "K_I_v"  (all < 0), "K_P_yaw", "K_I_yaw" (>= 0)},
      "eta_threshold": η* (> 0), "alpha": α (0 < α <= 1),
      "robot": {"r", "J_wheel", "m_body", "m_wheel", "l", "l_imu", "wheel_acc_max", "g"} (all > 0),
      "torque_limit_nm": per-wheel command limit (> 0),
      "signal_processing": {"filter_time_constant_s" (>= 0), "mtt_slew_rate_nm_per_s" (>= 0),
-                           "max_wheel_speed_rad_s" (> 0), "fall_angle_deg" (0 < · < 90)},
+                           "max_wheel_speed_rad_s" (> 0), "fall_angle_deg" (0 < · < 90),
+                           "wheel_rate_source": "gyro" | "pitch_difference",
+                           "encoder_period_rad" (>= 0; 0: encoders never wrap)},
      "switching": {"release_ratio" (0 < · <= 1), "indicator_time_constant_s" (>= 0),
                    "blend_width" (>= 0), "friction_gain" (>= 0), "demand_gain" (>= 0),
                    "friction_time_constant_s" (> 0)},
@@ -31,6 +37,9 @@ File format (``frozen_controller.json``, schema ``twipjax.frozen_controller`` ve
 ``switching`` is the proposed limiter's switch (plain, hysteresis, filtered indicator, blend,
 friction-adaptive threshold; see :mod:`twipjax.control.controller`). Version 1 files (no
 ``switching``, no ``robot.g``) still load: they get the paper's plain switch and g = 9.81 m/s².
+Version 1 and 2 files (no ``wheel_rate_source`` / ``encoder_period_rad``) load with the law they
+were frozen with, ``"pitch_difference"``, and a 2π encoder period (which leaves every increment
+below π, the only ones those versions accepted, unchanged); re-freeze them to get the gyro law.
 """
 
 from __future__ import annotations
@@ -43,6 +52,7 @@ from typing import Any
 from twipjax import __version__
 from twipjax.control.defaults import (
     CONTROL_PERIOD,
+    ENCODER_PERIOD,
     FALL_ANGLE_DEG,
     MODES,
     MTT_SLEW_RATE,
@@ -51,13 +61,14 @@ from twipjax.control.defaults import (
     PAPER_GAINS,
     PAPER_YAW_GAINS,
     PLAIN_SWITCHING,
+    WHEEL_RATE_SOURCES,
 )
 from twipjax.dynamics.params import RobotParams
 from twipjax.jsonio import atomic_write_json, check_document, finite_float, read_json
 
 SCHEMA = "twipjax.frozen_controller"
-VERSION = 2
-READABLE_VERSIONS = (1, 2)
+VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
 GAIN_NAMES = ("K_P_theta", "K_D_theta", "K_P_v", "K_I_v")
 YAW_GAIN_NAMES = ("K_P_yaw", "K_I_yaw")
 ROBOT_FIELDS = ("r", "J_wheel", "m_body", "m_wheel", "l", "l_imu", "wheel_acc_max", "g")
@@ -71,7 +82,10 @@ SWITCHING_FIELDS = {  # JSON name -> SwitchingParams field
 }
 V1_GRAVITY = 9.81
 PROCESSING_FIELDS = ("filter_time_constant_s", "mtt_slew_rate_nm_per_s", "max_wheel_speed_rad_s",
-                     "fall_angle_deg")
+                     "fall_angle_deg", "wheel_rate_source", "encoder_period_rad")
+V2_PROCESSING_FIELDS = PROCESSING_FIELDS[:4]
+LEGACY_WHEEL_RATE_SOURCE = "pitch_difference"
+"""The law version 1 and 2 files were frozen with (they load with it, unchanged)."""
 PROVENANCE_FIELDS = ("twipjax_version", "git_commit", "source", "loss", "seed")
 DEFAULT_MAX_WHEEL_SPEED = 150.0
 """rad/s (19 m/s at r = 0.127 m): an encoder step beyond ``max_wheel_speed · dt`` is a fault."""
@@ -114,6 +128,8 @@ class FrozenConfig:
     fall_angle_deg: float
     provenance: dict = field(default_factory=dict)
     switching: dict = field(default_factory=lambda: dict(PLAIN_SWITCHING))
+    wheel_rate_source: str = "gyro"
+    encoder_period: float = ENCODER_PERIOD
 
     def to_dict(self) -> dict:
         return {
@@ -131,6 +147,8 @@ class FrozenConfig:
                 "mtt_slew_rate_nm_per_s": self.mtt_slew_rate,
                 "max_wheel_speed_rad_s": self.max_wheel_speed,
                 "fall_angle_deg": self.fall_angle_deg,
+                "wheel_rate_source": self.wheel_rate_source,
+                "encoder_period_rad": self.encoder_period,
             },
             "switching": {k: self.switching[f] for k, f in SWITCHING_FIELDS.items()},
             "provenance": dict(self.provenance),
@@ -180,8 +198,20 @@ class FrozenConfig:
         if limit <= 0:
             raise ValueError(f"field 'torque_limit_nm': must be > 0, got {limit}")
         sp = _section(doc, "signal_processing")
-        _no_unknown(sp, PROCESSING_FIELDS, "signal_processing")
-        proc = {k: _number(sp, k, "signal_processing") for k in PROCESSING_FIELDS}
+        legacy = doc["version"] < 3
+        numeric = V2_PROCESSING_FIELDS + (() if legacy else ("encoder_period_rad",))
+        _no_unknown(sp, V2_PROCESSING_FIELDS if legacy else PROCESSING_FIELDS, "signal_processing")
+        proc = {k: _number(sp, k, "signal_processing") for k in numeric}
+        if legacy:
+            proc["wheel_rate_source"] = LEGACY_WHEEL_RATE_SOURCE
+            proc["encoder_period_rad"] = ENCODER_PERIOD
+        else:
+            proc["wheel_rate_source"] = sp.get("wheel_rate_source")
+            if proc["wheel_rate_source"] not in WHEEL_RATE_SOURCES:
+                raise ValueError("field 'signal_processing.wheel_rate_source': expected one of "
+                                 f"{sorted(WHEEL_RATE_SOURCES)}, got {sp.get('wheel_rate_source')!r}")
+            if proc["encoder_period_rad"] < 0:
+                raise ValueError("field 'signal_processing.encoder_period_rad': must be >= 0")
         for k in ("filter_time_constant_s", "mtt_slew_rate_nm_per_s"):
             if proc[k] < 0:
                 raise ValueError(f"field 'signal_processing.{k}': must be >= 0, got {proc[k]}")
@@ -213,6 +243,7 @@ class FrozenConfig:
             mtt_slew_rate=proc["mtt_slew_rate_nm_per_s"],
             max_wheel_speed=proc["max_wheel_speed_rad_s"], fall_angle_deg=proc["fall_angle_deg"],
             provenance=dict(prov), switching=switching,
+            wheel_rate_source=proc["wheel_rate_source"], encoder_period=proc["encoder_period_rad"],
         )
 
 
@@ -227,7 +258,8 @@ def paper_config(mode: str = "proposed", robot: RobotParams | None = None) -> Fr
         "torque_limit_nm": float(robot.torque_max),
         "signal_processing": {"filter_time_constant_s": 0.0, "mtt_slew_rate_nm_per_s": MTT_SLEW_RATE,
                               "max_wheel_speed_rad_s": DEFAULT_MAX_WHEEL_SPEED,
-                              "fall_angle_deg": FALL_ANGLE_DEG},
+                              "fall_angle_deg": FALL_ANGLE_DEG, "wheel_rate_source": "gyro",
+                              "encoder_period_rad": ENCODER_PERIOD},
         "switching": {k: PLAIN_SWITCHING[f] for k, f in SWITCHING_FIELDS.items()},
         "provenance": {"twipjax_version": __version__, "git_commit": None, "source": "paper defaults",
                        "loss": None, "seed": None},
@@ -255,11 +287,21 @@ def config_from_params(params, provenance: dict | None = None) -> FrozenConfig:
         "signal_processing": {
             "filter_time_constant_s": float(params.filter_time_constant),
             "mtt_slew_rate_nm_per_s": float(params.mtt_slew_rate),
-            "max_wheel_speed_rad_s": DEFAULT_MAX_WHEEL_SPEED, "fall_angle_deg": FALL_ANGLE_DEG},
+            "max_wheel_speed_rad_s": DEFAULT_MAX_WHEEL_SPEED, "fall_angle_deg": FALL_ANGLE_DEG,
+            "wheel_rate_source": {v: k for k, v in WHEEL_RATE_SOURCES.items()}[
+                int(params.wheel_rate_source)],
+            "encoder_period_rad": float(params.encoder_period)},
         "switching": {k: float(getattr(params.switching, f)) for k, f in SWITCHING_FIELDS.items()},
         "provenance": prov,
     }
     return FrozenConfig.from_dict(doc)
+
+
+def unwrap_increment(delta: float, period: float) -> float:
+    """The exact float port of :func:`twipjax.control.controller.unwrap_increment`."""
+    if period > 0:
+        return delta - period * math.floor(delta / period + 0.5)
+    return delta
 
 
 def _step(x: float) -> float:
@@ -286,6 +328,7 @@ class FrozenController:
         self.config = config
         c = config
         self._mode = MODES[c.mode]
+        self._from_gyro = c.wheel_rate_source == "gyro"
         self._beta = c.dt / (c.filter_time_constant + c.dt)
         rob = c.robot
         self._k = 2.0 * rob["J_wheel"] / (c.alpha * (rob["m_body"] + 2.0 * rob["m_wheel"]) * rob["r"])
@@ -328,7 +371,8 @@ class FrozenController:
     def _start(self, wl, wr, pitch, pitch_rate):
         dt = self.config.dt
         rl, rr = self._init_rates
-        self._angle = [wl + pitch - dt * rl, wr + pitch - dt * rr]
+        self._enc = [wl - dt * (rl - pitch_rate), wr - dt * (rr - pitch_rate)]
+        self._pitch = pitch - dt * pitch_rate
         self._rate = [rl, rr]
         self._wheel_acc = [0.0, 0.0]
         self._pitch_rate = pitch_rate
@@ -349,7 +393,41 @@ class FrozenController:
 
     def step(self, v_ref, yaw_rate_ref, wheel_angle_left, wheel_angle_right, pitch, pitch_rate,
              yaw_rate, imu_ax, imu_az, torque_left, torque_right):
-        """One control period; returns ``(tau_left, tau_right)`` in N·m (see module docstring)."""
+        """One control period, called every ``control_period_s``; returns ``(tau_left, tau_right)``.
+
+        Inputs (floats, SI units; read them in this order every period, sampled together):
+
+        ==========================  ============================================================
+        ``v_ref``                   m/s, chassis speed set-point, forward positive
+        ``yaw_rate_ref``            rad/s, yaw-rate set-point, counter-clockwise from above
+        ``wheel_angle_left/right``  rad, each wheel's encoder **relative to the body** (the motor
+                                    stator is on the pendulum): φ_i − θ, positive when the wheel
+                                    rolls the robot forward. Counts × 2π / CPR; it may wrap
+                                    (absolute encoder) or overflow (counter): increments are
+                                    unwrapped modulo ``encoder_period_rad`` (2π by default), so
+                                    a wrap never trips the encoder fault. Only increments are
+                                    used: any offset is harmless.
+        ``pitch``                   rad, attitude (e.g. complementary filter), **forward lean
+                                    positive**, 0 upright
+        ``pitch_rate``              rad/s, gyro pitch rate, d(pitch)/dt in the same sign
+        ``yaw_rate``                rad/s, gyro yaw rate, counter-clockwise from above
+        ``imu_ax``, ``imu_az``      m/s², accelerometer at ``l_imu`` above the axle in the
+                                    paper's eq. (7) convention: body x forward, z up the body
+                                    axis; upright at rest ``ax = 0``, ``az = −g``. A physical
+                                    accelerometer's specific force f maps to it by
+                                    ``ax = f_x + 2 g sinθ``, ``az = f_z − 2 g cosθ``.
+        ``torque_left/right``       N·m, measured motor torque at the wheel (current × K_t ×
+                                    gear × efficiency) of the *previous* command, positive
+                                    driving forward
+        ==========================  ============================================================
+
+        The wheel rate is ``ω = Δφ_rel / dt + pitch_rate`` (``wheel_rate_source`` "gyro", the
+        default) or ``(Δφ_rel + Δpitch) / dt`` ("pitch_difference", files of versions 1–2).
+        Outputs: wheel torque commands (left, right), N·m, positive driving forward, within
+        ``±torque_limit_nm``. ``last_info`` holds the internal signals; a fault (non-finite
+        input, |ω| > ``max_wheel_speed_rad_s``, |pitch| > ``fall_angle_deg``) latches zero torque
+        until :meth:`reset`.
+        """
         inputs = (v_ref, yaw_rate_ref, wheel_angle_left, wheel_angle_right, pitch, pitch_rate,
                   yaw_rate, imu_ax, imu_az, torque_left, torque_right)
         if self.fault is not None:
@@ -367,12 +445,18 @@ class FrozenController:
             self._start(wl, wr, pitch, pitch_rate)
         c, rob = self.config, self.config.robot
         dt, beta, r = c.dt, self._beta, rob["r"]
-        angle = (wl + pitch, wr + pitch)
-        if (abs(angle[0] - self._angle[0]) > self._max_step
-                or abs(angle[1] - self._angle[1]) > self._max_step):
-            return self._trip("encoder jump")
+        enc = (wl, wr)
+        d_enc = [unwrap_increment(enc[i] - self._enc[i], c.encoder_period) for i in range(2)]
+        if self._from_gyro:
+            rate = [d_enc[i] / dt + pitch_rate for i in range(2)]
+        else:
+            rate = [(d_enc[i] + (pitch - self._pitch)) / dt for i in range(2)]
+        for w in rate:  # the C port's order: wheel by wheel
+            if not math.isfinite(w):
+                return self._trip("non-finite wheel rate")
+            if abs(w) * dt > self._max_step:
+                return self._trip("encoder jump")
 
-        rate = [(angle[i] - self._angle[i]) / dt for i in range(2)]
         wacc = [self._wheel_acc[i] + beta * ((rate[i] - self._rate[i]) / dt - self._wheel_acc[i])
                 for i in range(2)]
         pacc_raw = (pitch_rate - self._pitch_rate) / dt
@@ -424,7 +508,8 @@ class FrozenController:
         tau_l = min(max(0.5 * (tau - u_yaw), -lim), lim)
         tau_r = min(max(0.5 * (tau + u_yaw), -lim), lim)
 
-        self._angle = list(angle)
+        self._enc = list(enc)
+        self._pitch = pitch
         self._rate = rate
         self._wheel_acc = wacc
         self._pitch_rate = pitch_rate

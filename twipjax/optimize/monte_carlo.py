@@ -5,7 +5,7 @@ outcome do not depend on the chunk size, the batch size or the number of devices
 a pure function of an index array (the caller applies ``jit`` and shards the indices);
 :func:`wilson_interval` and :func:`summarize` turn outcomes into statistics. No I/O here.
 
-Distributions (``Distributions``; every range is ``(low, high)``, sampled uniformly):
+Distributions (``Distributions``; every range is ``(low, high)``, sampled uniformly unless noted):
 
 ====================  =====================  ==============================================
 field                 default                meaning
@@ -23,14 +23,31 @@ field                 default                meaning
 ``mass_rel``          0.10                   m_B, m_W each scaled by U(1 − x, 1 + x)
 ``inertia_rel``       0.10                   I_2, I_1, I_3, J_W each scaled by U(1 − x, 1 + x)
 ``l_rel``             0.10                   l scaled by U(1 − x, 1 + x)
-``noise_scale``       (0.0, 1.0)             × the noise of ``realistic_sensors()``
-``bias_scale``        (0.0, 1.0)             × bias levels (0.05 m/s², 0.002 rad/s, 0.005 rad,
-                                             0.1 N·m), each with a random sign
+``noise_scale``       (1.0, 1.0)             × every sampled noise level (0: noiseless)
+``bias_scale``        (1.0, 1.0)             × every sampled bias level (0: unbiased)
 ``initial_pitch_deg`` (-3.0, 3.0) deg        initial pitch
+``pitch_noise``       (1e-4, 0.09) rad       white noise on the attitude output, log-uniform
+``gyro_noise``        (1e-3, 0.36) rad/s     gyro white noise (both axes), log-uniform
+``accel_noise``       (0.01, 1.0) m/s²       accelerometer white noise, log-uniform
+``torque_noise``      (0.01, 1.0) N·m        measured-torque noise, log-uniform
+``pitch_bias``        (1e-4, 0.02) rad       attitude bias, log-uniform, random sign
+``gyro_bias``         (1e-4, 0.05) rad/s     initial gyro bias, log-uniform, random sign
+``accel_bias``        (1e-3, 0.2) m/s²       accelerometer bias, log-uniform, random sign
+``torque_bias``       (1e-3, 0.2) N·m        measured-torque bias, log-uniform, random sign
+``encoder_cpr``       (1024, 262144)         encoder counts per revolution, log-uniform,
+                                             whole counts ([0, 0]: not quantised)
+``sensor_delay``      (0, 3) periods         every sensor's delay, uniform over the integers
+``attitude_time_``    (0.2, 2.0) s           complementary-filter time constant (0: the
+``constant``                                 true pitch plus noise)
 ====================  =====================  ==============================================
 
-The controller keeps the *nominal* robot as its model while the plant is perturbed (model
-mismatch), and every sensor has its one-sample delay.
+The sensors are ``realistic_sensors()`` (gyro bias random walk, 2π-wrapping encoders, torque
+quantisation) with the levels above. The ranges reach at least twice past every controller's
+cliff measured by ``experiments/sensor_tolerance.py`` (the level where its survival on the paper's
+ice drops below 0.5: conventional MTTE at 44 mrad pitch noise, 0.18 rad/s gyro noise and 22 000
+counts per revolution; the proposed law showed none within the tested levels); noise levels are
+log-uniform, so half the draws lie below the geometric mean of each range. The controller keeps
+the *nominal* robot as its model while the plant is perturbed (model mismatch).
 """
 
 from __future__ import annotations
@@ -46,7 +63,7 @@ from twipjax import sim
 from twipjax.control.controller import ControllerParams, Reference
 from twipjax.dynamics import full, longitudinal
 from twipjax.dynamics.params import RobotParams
-from twipjax.dynamics.sensors import SensorConfig, realistic_sensors
+from twipjax.dynamics.sensors import MAX_DELAY, SensorConfig, realistic_sensors
 from twipjax.dynamics.surface import FLOOR, Patch, make_surface
 
 PLANTS = ("longitudinal", "full", "mjx")
@@ -65,13 +82,27 @@ class Distributions(NamedTuple):
     mass_rel: float = 0.10
     inertia_rel: float = 0.10
     l_rel: float = 0.10
-    noise_scale: tuple = (0.0, 1.0)
-    bias_scale: tuple = (0.0, 1.0)
+    noise_scale: tuple = (1.0, 1.0)
+    bias_scale: tuple = (1.0, 1.0)
     initial_pitch_deg: tuple = (-3.0, 3.0)
+    pitch_noise: tuple = (1e-4, 0.09)
+    gyro_noise: tuple = (1e-3, 0.36)
+    accel_noise: tuple = (0.01, 1.0)
+    torque_noise: tuple = (0.01, 1.0)
+    pitch_bias: tuple = (1e-4, 0.02)
+    gyro_bias: tuple = (1e-4, 0.05)
+    accel_bias: tuple = (1e-3, 0.2)
+    torque_bias: tuple = (1e-3, 0.2)
+    encoder_cpr: tuple = (1024.0, 262144.0)
+    sensor_delay: tuple = (0.0, 3.0)
+    attitude_time_constant: tuple = (0.2, 2.0)
 
 
+SENSOR_NOISES = ("pitch_noise", "gyro_noise", "accel_noise", "torque_noise")
+SENSOR_BIASES = ("pitch_bias", "gyro_bias", "accel_bias", "torque_bias")
 _RANGES = ("ice_mu_s", "ice_mu_k_ratio", "patch_start", "patch_length", "v_start", "v_step",
-           "t_step", "noise_scale", "bias_scale", "initial_pitch_deg")
+           "t_step", "noise_scale", "bias_scale", "initial_pitch_deg", "encoder_cpr",
+           "sensor_delay", "attitude_time_constant") + SENSOR_NOISES + SENSOR_BIASES
 _SCALARS = ("one_wheel_prob", "mass_rel", "inertia_rel", "l_rel")
 
 
@@ -122,6 +153,22 @@ def distributions_from_dict(overrides: dict, base: Distributions | None = None) 
             raise ValueError(f"distribution field {name!r}: a relative spread in [0, 1)")
     if d.v_start[0] < 0:
         raise ValueError("distribution field 'v_start': speeds must be >= 0")
+    for name in ("noise_scale", "bias_scale", "attitude_time_constant"):
+        if getattr(d, name)[0] < 0:
+            raise ValueError(f"distribution field {name!r}: levels must be >= 0, got "
+                             f"{getattr(d, name)}")
+    for name in SENSOR_NOISES + SENSOR_BIASES:
+        lo, hi = getattr(d, name)
+        if not (lo > 0 or lo == hi == 0):
+            raise ValueError(f"distribution field {name!r}: a log-uniform range needs "
+                             f"0 < low <= high (or [0, 0]: off), got {getattr(d, name)}")
+    cpr = d.encoder_cpr
+    if not (cpr == (0.0, 0.0) or cpr[0] >= 1):
+        raise ValueError("distribution field 'encoder_cpr': counts per revolution >= 1 "
+                         f"(or [0, 0]: not quantised), got {cpr}")
+    if not (0 <= d.sensor_delay[0] and d.sensor_delay[1] <= MAX_DELAY):
+        raise ValueError(f"distribution field 'sensor_delay': periods in [0, {MAX_DELAY}], got "
+                         f"{d.sensor_delay}")
     return d
 
 
@@ -143,15 +190,33 @@ class SampleParams(NamedTuple):
     noise_scale: Any
     bias_scale: Any
     initial_pitch: Any  # rad
+    sensor_noise: Any  # (4,) pitch (rad), gyro (rad/s), accel (m/s²), torque (N·m), × noise_scale
+    sensor_bias: Any  # (4,) the same channels' biases, signed, × bias_scale
+    encoder_cpr: Any  # counts per revolution (0: not quantised)
+    sensor_delay: Any  # periods, every sensor
+    attitude_time_constant: Any  # s, complementary filter (0: true pitch)
 
 
 def _uniform(key, bounds):
     return jax.random.uniform(key, (), minval=bounds[0], maxval=bounds[1])
 
 
+def _log_uniform_each(key, bounds):
+    """(len(bounds),) independent log-uniform draws on each [low, high]; (0, 0) gives 0."""
+    lo = jnp.array([math.log(max(b[0], 1e-300)) for b in bounds])
+    hi = jnp.array([math.log(max(b[1], 1e-300)) for b in bounds])
+    on = jnp.array([b[1] > 0 for b in bounds])
+    return jnp.where(on, jnp.exp(jax.random.uniform(key, (len(bounds),), minval=lo, maxval=hi)), 0.0)
+
+
+def _log_uniform(key, bounds):
+    """Log-uniform on [low, high], rounded to a whole count; (0, 0) gives 0 (not quantised)."""
+    return jnp.round(_log_uniform_each(key, [bounds])[0])
+
+
 def sample_params(key, dist: Distributions, scenario: str = "random") -> SampleParams:
     """Draw one example's parameters from its own key (see the module docstring)."""
-    k = jax.random.split(key, 16)
+    k = jax.random.split(key, 21)
     mu_s = _uniform(k[0], dist.ice_mu_s)
     lane = jnp.where(jax.random.uniform(k[4]) < dist.one_wheel_prob,
                      1 + (jax.random.uniform(k[5]) < 0.5).astype(jnp.int32), 0)
@@ -183,21 +248,30 @@ def sample_params(key, dist: Distributions, scenario: str = "random") -> SampleP
         noise_scale=_uniform(k[12], dist.noise_scale),
         bias_scale=_uniform(k[13], dist.bias_scale),
         initial_pitch=jnp.radians(_uniform(k[14], dist.initial_pitch_deg)),
+        sensor_noise=_log_uniform_each(k[15], [getattr(dist, n) for n in SENSOR_NOISES]),
+        sensor_bias=_log_uniform_each(k[16], [getattr(dist, n) for n in SENSOR_BIASES])
+        * jnp.where(jax.random.uniform(k[17], (4,)) < 0.5, -1.0, 1.0),
+        encoder_cpr=_log_uniform(k[18], dist.encoder_cpr),
+        sensor_delay=jnp.minimum(jnp.floor(_uniform(k[19], (dist.sensor_delay[0],
+                                                             dist.sensor_delay[1] + 1.0))),
+                                 dist.sensor_delay[1]),
+        attitude_time_constant=_uniform(k[20], dist.attitude_time_constant),
     )
 
 
-def sample_sensors(p: SampleParams, key) -> SensorConfig:
+def sample_sensors(p: SampleParams, key=None) -> SensorConfig:
+    """The sensors of one example: ``realistic_sensors()`` with the sampled channel levels.
+
+    ``key`` is unused (kept for callers that pass one): every draw lives in ``p``.
+    """
     base = realistic_sensors()
-    signs = jnp.where(jax.random.uniform(key, (4,)) < 0.5, -1.0, 1.0)
+    noise = p.noise_scale * p.sensor_noise
+    bias = p.bias_scale * p.sensor_bias
     return base._replace(
-        accel_noise=p.noise_scale * base.accel_noise,
-        gyro_noise=p.noise_scale * base.gyro_noise,
-        pitch_noise=p.noise_scale * base.pitch_noise,
-        torque_noise=p.noise_scale * base.torque_noise,
-        accel_bias=p.bias_scale * 0.05 * signs[0],
-        gyro_bias=p.bias_scale * 0.002 * signs[1],
-        pitch_bias=p.bias_scale * 0.005 * signs[2],
-        torque_bias=p.bias_scale * 0.1 * signs[3],
+        pitch_noise=noise[0], gyro_noise=noise[1], accel_noise=noise[2], torque_noise=noise[3],
+        pitch_bias=bias[0], gyro_bias=bias[1], accel_bias=bias[2], torque_bias=bias[3],
+        counts_per_rev=p.encoder_cpr, imu_delay=p.sensor_delay, encoder_delay=p.sensor_delay,
+        torque_delay=p.sensor_delay, attitude_time_constant=p.attitude_time_constant,
     )
 
 
@@ -230,12 +304,14 @@ def sample_surface(p: SampleParams):
 
 def run_sample(index, seed: int, dist: Distributions, nominal: RobotParams, controllers,
                plant: str = "longitudinal", scenario: str = "random", duration: float = 8.0,
-               evaluate=None):
+               evaluate=None, sensors: SensorConfig | None = None):
     """Sample ``index`` under every controller: ``(SampleParams, outcome with a (C,) axis)``.
 
     ``controllers`` is a ``ControllerParams`` pytree stacked along a leading controller axis.
     ``evaluate`` (default :func:`twipjax.sim.simulate_summary`) reduces one run; it is called as
     ``evaluate(plant, init, reference, steps, robot, surface, controller, sensors, key)``.
+    ``sensors`` (a :class:`SensorConfig`, possibly traced) replaces the sampled sensors: the
+    sensor-tolerance study sets one channel and samples the rest of the example.
     """
     evaluate = sim.simulate_summary if evaluate is None else evaluate
     key = jax.random.fold_in(jax.random.PRNGKey(seed), index)
@@ -243,7 +319,7 @@ def run_sample(index, seed: int, dist: Distributions, nominal: RobotParams, cont
     p = sample_params(k_params, dist, scenario)
     robot = perturbed_robot(p, nominal)
     surface = sample_surface(p)
-    sensors = sample_sensors(p, k_sensors)
+    sensors = sample_sensors(p, k_sensors) if sensors is None else sensors
     if plant == "longitudinal":
         init = longitudinal.rolling_state(robot, pitch=p.initial_pitch, v=p.v_initial)
     elif plant == "full":
@@ -266,10 +342,10 @@ def run_sample(index, seed: int, dist: Distributions, nominal: RobotParams, cont
 
 
 def run_chunk(indices, seed, dist, nominal, controllers, plant="longitudinal", scenario="random",
-              duration=8.0, evaluate=None):
+              duration=8.0, evaluate=None, sensors=None):
     """:func:`run_sample` vmapped over an index array (shard it to spread over devices)."""
     return jax.vmap(lambda i: run_sample(i, seed, dist, nominal, controllers, plant, scenario,
-                                         duration, evaluate))(indices)
+                                         duration, evaluate, sensors))(indices)
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:

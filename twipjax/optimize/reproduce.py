@@ -7,13 +7,14 @@ of them (the caller applies ``jax.jit``), so the twelve runs of §4 compile once
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 
 from twipjax import sim
 from twipjax.control.controller import MODES, paper_controller
 from twipjax.dynamics.params import RobotParams
 from twipjax.dynamics.sensors import IDEAL_SENSORS, SensorConfig
 from twipjax.dynamics.surface import ICE
-from twipjax.scenarios import SCENARIOS, paper_scenario, stack
+from twipjax.scenarios import SCENARIOS, paper_scenario, reference_at, stack
 
 CONTROLLERS = tuple(MODES)
 
@@ -58,3 +59,21 @@ def simulate_grid(robot: RobotParams, data, ctrl, sensors: SensorConfig = IDEAL_
         return sim.simulate(plant, d.initial_state, d.reference, robot, d.surface, c, sensors, key)
 
     return jax.vmap(one)(data, ctrl)
+
+
+def simulate_grid_trials(robot: RobotParams, data, ctrl, trials: int, sensors: SensorConfig,
+                         seed: int = 0, plant="full", dt: float = 1e-3):
+    """:class:`twipjax.sim.Summary` of every grid cell over ``trials`` seeded sensor realisations.
+
+    Trial ``j`` draws its sensor noise from ``fold_in(PRNGKey(seed), j)`` in every cell (common
+    random numbers across cells). Leaves are (cells, trials). Pure; the caller applies ``jit``.
+    """
+    steps = data.reference.v_ref.shape[-1]
+    keys = jax.vmap(lambda j: jax.random.fold_in(jax.random.PRNGKey(seed), j))(jnp.arange(trials))
+
+    def one(d, c, key):
+        return sim.simulate_summary(plant, d.initial_state, reference_at(d.reference, dt), steps,
+                                    robot, d.surface, c, sensors, key)
+
+    per_cell = jax.vmap(one, in_axes=(None, None, 0))
+    return jax.vmap(per_cell, in_axes=(0, 0, None))(data, ctrl, keys)

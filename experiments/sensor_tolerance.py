@@ -1,0 +1,254 @@
+"""Sensor tolerance study: survival against each sensor imperfection alone, before and after the
+gyro wheel-rate reconstruction.
+
+    python experiments/sensor_tolerance.py --out DIR [--quick] [--trials N] [--seed S]
+        [--tuned frozen_controller.json] [--duration T]
+
+For pid, mtte, proposed and the tuned controller (``--tuned``, default
+``experiments/frozen_tuned/default.json`` when it exists), each with the wheel rate from the gyro
+(the default law) and from the differentiated pitch (the earlier law), on the paper's ice
+profiles (acceleration and deceleration; ice μ_s 0.2 / μ_k 0.1 at a random position, ±10 %
+robot: :func:`twipjax.optimize.sensor_tolerance.paper_ice`), it measures survival with Wilson 95 %
+intervals over ``--trials`` seeded examples per level of each channel of
+:data:`twipjax.optimize.sensor_tolerance.CHANNELS`, all other sensors perfect; plus the combined
+robot-ready target (pitch noise 5 mrad, gyro noise 0.02 rad/s, 1024-count encoders).
+
+The same example indices (common random numbers) serve every level and controller. One compile
+per profile; the sensors are a traced argument. Each finished (profile, channel, level) is kept in
+``DIR/partial.json`` (atomic), and a rerun resumes from it. Outputs: ``DIR/tolerance.json``
+(survival, intervals and cliffs), ``DIR/tolerance_curves.png`` and ``DIR/cliffs.md``.
+For both cores of a CPU, run with ``XLA_FLAGS=--xla_force_host_platform_device_count=2``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _common import load_robot, provenance  # noqa: E402
+
+from twipjax.control.controller import MODES, WHEEL_RATE_SOURCES, paper_controller  # noqa: E402
+from twipjax.control.controller import params_from_frozen  # noqa: E402
+from twipjax.control.frozen import FrozenController  # noqa: E402
+from twipjax.jsonio import atomic_write_json, atomic_write_text, read_json  # noqa: E402
+from twipjax.optimize import monte_carlo as mc  # noqa: E402
+from twipjax.optimize import sensor_tolerance as st  # noqa: E402
+from twipjax.scenarios import stack  # noqa: E402
+
+SCHEMA = "twipjax.sensor_tolerance"
+PROFILES = ("acceleration", "deceleration")
+DEFAULT_TUNED = Path(__file__).parent / "frozen_tuned" / "default.json"
+SOURCES = {"gyro": "", "pitch_difference": "/pitch_diff"}
+
+
+def parse_args(argv):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--quick", action="store_true", help="a few levels, 8 trials, 4 s (smoke test)")
+    ap.add_argument("--trials", type=int, default=None, help="examples per level (default 64)")
+    ap.add_argument("--seed", type=int, default=2000)
+    ap.add_argument("--tuned", default=None, help="frozen controller JSON of the tuned law")
+    ap.add_argument("--duration", type=float, default=None, help="s (default 8, quick 4)")
+    ap.add_argument("--robot", default=None)
+    ap.add_argument("--no-figures", action="store_true")
+    args = ap.parse_args(argv)
+    args.trials = args.trials or (8 if args.quick else 64)
+    args.duration = args.duration or (4.0 if args.quick else 8.0)
+    if args.trials <= 0 or args.duration <= 0:
+        ap.error("--trials and --duration must be positive")
+    return args
+
+
+def controllers(robot, tuned_path):
+    """{name: ControllerParams}: each base law with both wheel-rate reconstructions."""
+    bases = {m: paper_controller(m, model=robot) for m in ("pid", "mtte", "proposed")}
+    path = Path(tuned_path) if tuned_path else (DEFAULT_TUNED if DEFAULT_TUNED.exists() else None)
+    if path is not None:
+        bases["tuned"] = params_from_frozen(FrozenController.load(path).config, robot)
+    out = {}
+    for name, base in bases.items():
+        for source, suffix in SOURCES.items():
+            out[name + suffix] = base._replace(wheel_rate_source=WHEEL_RATE_SOURCES[source])
+    return out, (str(path) if path else None)
+
+
+def levels_of(quick):
+    chans = {n: (st.QUICK_LEVELS[n] if quick else c.levels)
+             for n, c in st.CHANNELS.items() if not quick or n in st.QUICK_LEVELS}
+    return chans
+
+
+def f32(tree):
+    return jax.tree.map(lambda x: jnp.asarray(x) if np.asarray(x).dtype.kind in "iub"
+                        else jnp.asarray(x, jnp.float32), tree)
+
+
+def run_all(args, ctrls, robot, out):
+    names = list(ctrls)
+    stacked = f32(stack([ctrls[n] for n in names]))
+    partial_path = out / "partial.json"
+    done = read_json(partial_path)["cells"] if partial_path.exists() else {}
+    chans = levels_of(args.quick)
+    work = [(p, c, lv) for p in PROFILES for c, lvs in chans.items() for lv in lvs]
+    work += [(p, "target", 0.0) for p in PROFILES]
+    devices = jax.local_devices()
+    mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+    lanes = 32 * len(devices)
+    padded = int(np.ceil(args.trials / lanes) * lanes)
+    idx = jax.device_put(np.arange(padded, dtype=np.int32), sharding)
+    runs = {p: jax.jit(lambda i, s, p=p: mc.run_chunk(i, args.seed, st.paper_ice(p), robot, stacked,
+                                                      "longitudinal", p, args.duration,
+                                                      sensors=s)[1])
+            for p in PROFILES}
+    bar = tqdm(total=len(work), initial=sum(_key(*w) in done for w in work), desc="tolerance",
+               unit="level")
+    for profile, channel, level in work:
+        key = _key(profile, channel, level)
+        if key in done:
+            continue
+        if channel == "target":
+            sensors = st.channel_sensors("pitch_noise", st.TARGET["pitch_noise"])._replace(
+                gyro_noise=st.TARGET["gyro_noise"], counts_per_rev=st.TARGET["counts_per_rev"])
+        else:
+            sensors = st.channel_sensors(channel, level)
+        o = jax.block_until_ready(runs[profile](idx, f32(sensors)))
+        ok = ~(np.asarray(o.fell) | np.asarray(o.diverged))[: args.trials]
+        done[key] = {"profile": profile, "channel": channel, "level": level,
+                     "survived": ok.sum(axis=0).astype(int).tolist(), "trials": args.trials}
+        atomic_write_json(partial_path, {"schema": SCHEMA + ".partial", "version": 1,
+                                         "controllers": names, "cells": done})
+        bar.set_postfix({"cell": f"{profile[:5]}/{channel}={level:g}",
+                         "proposed": f"{ok[:, names.index('proposed')].mean():.2f}"})
+        bar.update()
+    bar.close()
+    return names, done, chans
+
+
+def _key(profile, channel, level):
+    return f"{profile}|{channel}|{level!r}"
+
+
+def summarize(names, cells, chans, trials):
+    """Pooled (both profiles) and per-profile survival, Wilson intervals and cliffs."""
+    curves, cliffs = {}, {}
+    for channel, lvs in chans.items():
+        curves[channel] = {}
+        cliffs[channel] = {}
+        worse = st.CHANNELS[channel].worse_when
+        for c, name in enumerate(names):
+            pooled = [sum(cells[_key(p, channel, lv)]["survived"][c] for p in PROFILES)
+                      for lv in lvs]
+            n = trials * len(PROFILES)
+            rate = [k / n for k in pooled]
+            curves[channel][name] = {
+                "levels": list(lvs), "survival": rate,
+                "wilson95": [list(mc.wilson_interval(k, n)) for k in pooled],
+                "per_profile": {p: [cells[_key(p, channel, lv)]["survived"][c] / trials
+                                    for lv in lvs] for p in PROFILES},
+            }
+            first, interp = st.cliff(lvs, rate, worse)
+            cliffs[channel][name] = {"first_failing_level": first, "interpolated": interp}
+    target = {}
+    for c, name in enumerate(names):
+        target[name] = {}
+        for p in PROFILES:
+            k = cells[_key(p, "target", 0.0)]["survived"][c]
+            target[name][p] = {"survival": k / trials, "survived": k, "trials": trials,
+                               "wilson95": list(mc.wilson_interval(k, trials))}
+    return curves, cliffs, target
+
+
+def cliff_table(names, cliffs):
+    bases = [n for n in names if "/" not in n]
+    head = "| channel (unit) | " + " | ".join(f"{b} (gyro / pitch diff.)" for b in bases) + " |"
+    rows = [head, "|" + "---|" * (len(bases) + 1)]
+
+    def fmt(entry):
+        v = entry["interpolated"]
+        return "none" if v is None else f"{v:.3g}"
+
+    for channel, per in cliffs.items():
+        cells = [f"{fmt(per[b])} / {fmt(per[b + SOURCES['pitch_difference']])}" for b in bases]
+        rows.append(f"| {channel} ({st.CHANNELS[channel].unit}) | " + " | ".join(cells) + " |")
+    return "\n".join(rows) + "\n"
+
+
+def plot(path, names, curves):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    chans = list(curves)
+    cols = 3
+    rows = int(np.ceil(len(chans) / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
+    colors = dict(zip([n for n in names if "/" not in n], plt.rcParams["axes.prop_cycle"].by_key()["color"]))
+    for ax, channel in zip(axes.flat, chans):
+        for name in names:
+            base = name.split("/")[0]
+            c = curves[channel][name]
+            x = np.arange(len(c["levels"]))
+            lo, hi = np.array(c["wilson95"]).T
+            style = "-" if "/" not in name else "--"
+            ax.plot(x, c["survival"], style, marker="o", ms=3, color=colors[base],
+                    label=name if "/" not in name else f"{base} (pitch diff.)")
+            if "/" not in name:
+                ax.fill_between(x, lo, hi, color=colors[base], alpha=0.12)
+        ax.set_xticks(np.arange(len(c["levels"])))
+        ax.set_xticklabels([f"{v:g}" for v in c["levels"]], rotation=45, fontsize=7)
+        ax.axhline(0.5, color="grey", lw=0.6, ls=":")
+        ax.set(title=f"{channel} ({st.CHANNELS[channel].unit})", ylim=(-0.02, 1.02),
+               ylabel="survival")
+        ax.grid(alpha=0.3)
+    for ax in axes.flat[len(chans):]:
+        ax.axis("off")
+    axes.flat[0].legend(fontsize=7)
+    fig.suptitle("Survival on the paper's ice vs one sensor imperfection (solid: gyro ω, "
+                 "dashed: pitch-differenced ω; Wilson 95 % bands)", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    robot = load_robot(args.robot)
+    ctrls, tuned_path = controllers(robot, args.tuned)
+    out = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    names, cells, chans = run_all(args, ctrls, robot, out)
+    curves, cliffs, target = summarize(names, cells, chans, args.trials)
+    table = cliff_table(names, cliffs)
+    doc = {"schema": SCHEMA, "version": 1, "controllers": names, "trials_per_profile": args.trials,
+           "profiles": list(PROFILES), "duration_s": args.duration, "seed": args.seed,
+           "quick": args.quick, "tuned_file": tuned_path, "curves": curves, "cliffs": cliffs,
+           "target": {"sensors": st.TARGET, "survival": target}, "wall_time_s": time.time() - t0,
+           "modes": {n: int(ctrls[n].mode) for n in names}, "mode_names": MODES,
+           "provenance": provenance()}
+    atomic_write_json(out / "tolerance.json", doc)
+    atomic_write_text(out / "cliffs.md", table)
+    if not args.no_figures:
+        plot(out / "tolerance_curves.png", names, curves)
+    print("cliff (survival < 0.5, pooled over both profiles; gyro / pitch-differenced ω):")
+    print(table)
+    for name in names:
+        t = target[name]
+        print(f"target sensors  {name:22s} " + "  ".join(
+            f"{p} {t[p]['survival']:.3f} [{t[p]['wilson95'][0]:.3f}, {t[p]['wilson95'][1]:.3f}]"
+            for p in PROFILES))
+    print(f"wrote {out}/tolerance.json, cliffs.md and figures ({time.time() - t0:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
