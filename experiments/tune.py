@@ -100,6 +100,9 @@ def main(argv=None):
                              friction_t)
 
     value_and_grad = jax.jit(jax.value_and_grad(loss_fn))
+    masked_value_and_grad = jax.jit(
+        lambda u, idx, horizon, temperature, friction_t, seed: tu.batch_value_and_grad(
+            u, idx, base, seed, dist, robot, steps_sim, horizon, temperature, friction_t))
     exact_loss = jax.jit(lambda u, idx, seed: tu.batch_loss(u, idx, base, seed, dist, robot,
                                                             steps_sim, steps_sim, 0.0, 0.0))
 
@@ -129,17 +132,23 @@ def main(argv=None):
         temperature, friction_t, horizon = schedules(k, args.steps, steps_sim, quick)
         offset = 0 if quick else k * args.batch  # quick: one fixed batch (a deterministic descent)
         idx = jnp.arange(offset, offset + args.batch)
-        loss, grads = value_and_grad(u, idx, horizon, temperature, friction_t, args.seed)
+        loss, grads, dropped = masked_value_and_grad(u, idx, horizon, temperature, friction_t,
+                                                     args.seed)
+        dropped = int(dropped)
         u, opt_state, skipped = tu.safe_update(optimizer, loss, grads, opt_state, u)
         finite = not skipped
         ctrl = tu.to_controller(u, base)
         history.append({"step": k, "loss": float(loss) if finite else None, "skipped": not finite,
+                        "dropped_examples": dropped,
                         "temperature": temperature, "horizon_s": horizon * DT,
                         "env_steps": (k + 1) * env_per_step,
                         "eta_threshold": float(ctrl.eta_threshold), "alpha": float(ctrl.alpha),
                         "gains": np.asarray(ctrl.gains).tolist()})
         if not finite:
             tqdm.write(f"step {k}: non-finite loss or gradient; update skipped")
+        elif dropped:
+            tqdm.write(f"step {k}: {dropped} of {args.batch} examples had a non-finite gradient "
+                       "and were left out of the mean")
         bar.set_postfix(loss=f"{float(loss):.4g}", eta=f"{float(ctrl.eta_threshold):.3f}",
                         alpha=f"{float(ctrl.alpha):.3f}")
         if (k + 1) % 5 == 0 or k + 1 == args.steps:
@@ -254,17 +263,23 @@ def main(argv=None):
         "gradient_tuned": float(exact_loss(u, monitor, args.seed)),
         "cma_es_best": float(exact_loss(cma_best, monitor, args.seed)),
     }
+    first_batch = jnp.arange(0, args.batch)  # the examples of step 0 (in quick mode: every step)
+    first_batch_losses = {"paper_init": float(exact_loss(u0, first_batch, args.seed)),
+                          "gradient_tuned": float(exact_loss(u, first_batch, args.seed))}
 
     summary = {
         "schema": "twipjax.tune", "version": 1, "config": config, "config_hash": digest,
         "training_wall_time_s": train_time, "history": history, "cma_es_history": cma_history,
+        "skipped_steps": sum(bool(h["skipped"]) for h in history),
+        "dropped_examples": sum(h.get("dropped_examples", 0) for h in history),
         "tuned": {"gains": np.asarray(tuned.gains).tolist(),
                   "eta_threshold": float(tuned.eta_threshold), "alpha": float(tuned.alpha)},
         "paper": {"gains": np.asarray(paper.gains).tolist(),
                   "eta_threshold": float(paper.eta_threshold), "alpha": float(paper.alpha)},
         "relaxation_gap": {"smooth_loss": smooth_at, "exact_loss": exact_at},
         "gradient_bias_check": bias, "held_out": held_out, "mjx": mjx_result,
-        "monitor_exact_loss": monitor_losses, "provenance": provenance(),
+        "monitor_exact_loss": monitor_losses, "first_batch_exact_loss": first_batch_losses,
+        "provenance": provenance(),
     }
     atomic_write_json(args.out / "summary.json", summary)
     plots(args.out, summary, exact_loss, u, quick, args.seed)

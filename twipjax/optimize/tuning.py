@@ -190,6 +190,38 @@ def batch_loss(u, indices, base, seed, dist, nominal, steps, horizon, temperatur
     return jnp.mean(losses)
 
 
+def batch_value_and_grad(u, indices, base, seed, dist, nominal, steps, horizon, temperature,
+                         friction_temperature, weights=LossWeights(), scenario="random",
+                         fields=PAPER_FIELDS, remat=False):
+    """``(loss, grads, dropped)``: the mean loss and gradient over the examples of the batch
+    whose own loss and gradient are finite, and how many were dropped.
+
+    Reverse mode through a 6 s closed loop in float32 occasionally overflows for one example (the
+    estimators difference the plant state twice per period, so backward cotangents reach ~1e14
+    even in healthy examples, and a rare one overflows to inf; measured with the gyro law: one
+    example in ~100 of the default run). Averaging the others keeps the step, where the batch
+    mean would be NaN and the whole update lost. All examples dropped: NaN (``safe_update`` skips).
+    """
+    def one(i):
+        return jax.value_and_grad(lambda v: example_loss(i, v, base, seed, dist, nominal, steps,
+                                                         horizon, temperature,
+                                                         friction_temperature, weights, scenario,
+                                                         fields, remat))(u)
+
+    losses, grads = jax.vmap(one)(indices)
+    ok = jnp.isfinite(losses)
+    for g in jax.tree.leaves(grads):
+        ok = ok & jnp.all(jnp.isfinite(g.reshape(g.shape[0], -1)), axis=1)
+    n = jnp.sum(ok)
+    safe_n = jnp.maximum(n, 1)
+
+    def mean(x):
+        mask = ok.reshape((-1,) + (1,) * (x.ndim - 1))
+        return jnp.where(n > 0, jnp.sum(jnp.where(mask, x, 0.0), axis=0) / safe_n, jnp.nan)
+
+    return mean(losses), jax.tree.map(mean, grads), indices.shape[0] - n
+
+
 SLOTS = dict(zip(TUNABLE, Unconstrained._fields))
 """The :class:`Unconstrained` slot of each tunable field."""
 

@@ -1,0 +1,100 @@
+"""The main job's realistic-sensor matrix and the sensor-tolerance study, run as scripts."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from twipjax.optimize import sensor_tolerance as st
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load(name):
+    spec = importlib.util.spec_from_file_location(f"experiments_{name}",
+                                                  ROOT / "experiments" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(autouse=True)
+def keep_x64():
+    before = jax.config.jax_enable_x64
+    yield
+    jax.config.update("jax_enable_x64", before)
+
+
+def test_cliff_interpolation():
+    assert st.cliff([0, 1, 2, 3], [1.0, 0.9, 0.3, 0.0]) == (2.0, pytest.approx(1 + 0.4 / 0.6))
+    assert st.cliff([0, 1], [1.0, 0.6]) == (None, None)
+    assert st.cliff([0, 1], [0.2, 0.0]) == (0.0, 0.0)  # fails at the mildest level
+    lvl, at = st.cliff([4096, 1024], [1.0, 0.0], "lower")
+    assert lvl == 1024 and at == pytest.approx(2048.0)  # halfway in log counts
+    with pytest.raises(ValueError, match="unknown sensor channel"):
+        st.channel_sensors("magnetometer", 1.0)
+    with pytest.raises(ValueError, match="level"):
+        st.channel_sensors("pitch_noise", float("nan"))
+    assert st.channel_sensors("delay", 2.0).encoder_delay == 2.0
+
+
+@pytest.mark.slow
+def test_sensor_tolerance_quick_run_and_resume(tmp_path, capsys):
+    tol = _load("sensor_tolerance")
+    out = tmp_path / "tol"
+    tol.main(["--out", str(out), "--quick", "--trials", "8", "--no-figures"])
+    doc = json.loads((out / "tolerance.json").read_text())
+    assert doc["schema"] == "twipjax.sensor_tolerance" and doc["quick"]
+    names = doc["controllers"]
+    assert {"pid", "mtte", "proposed", "proposed/pitch_diff"} <= set(names)
+    for channel, levels in st.QUICK_LEVELS.items():
+        for name in names:
+            c = doc["curves"][channel][name]
+            assert c["levels"] == list(levels) and len(c["survival"]) == len(levels)
+            for s, (lo, hi) in zip(c["survival"], c["wilson95"]):
+                assert lo <= s <= hi
+    # Physics: the robot-ready target (5 mrad pitch noise, 0.02 rad/s gyro noise, 1024 counts)
+    # keeps the proposed law up with the gyro reconstruction, not with pitch differencing, and
+    # pid falls on the paper's ice with perfect sensors already.
+    target = doc["target"]["survival"]
+    for profile in ("acceleration", "deceleration"):
+        assert target["proposed"][profile]["survival"] >= 0.9
+        assert target["proposed/pitch_diff"][profile]["survival"] < 0.9
+    assert doc["cliffs"]["pitch_noise"]["pid"]["first_failing_level"] == 0.0
+    # 1024-count encoders alone make conventional MTTE fall (the paper's Case 2)
+    assert doc["curves"]["encoder_cpr"]["mtte"]["survival"][-1] < 0.5
+    assert doc["curves"]["encoder_cpr"]["proposed"]["survival"][-1] >= 0.9
+    assert "cliff" in capsys.readouterr().out
+    # A rerun resumes from partial.json: nothing is simulated again, the same numbers come out.
+    before = (out / "tolerance.json").read_text()
+    tol.main(["--out", str(out), "--quick", "--trials", "8", "--no-figures"])
+    again = json.loads((out / "tolerance.json").read_text())
+    assert again["curves"] == json.loads(before)["curves"]
+
+
+@pytest.mark.slow
+def test_main_job_realistic_matrix(tmp_path, capsys):
+    rep = _load("reproduce_paper")
+    out = tmp_path / "paper"
+    rep.main(["--out", str(out), "--trials", "4", "--no-figures"])
+    doc = json.loads((out / "outcomes.json").read_text())
+    cells = doc["realistic"]
+    assert len(cells) == 12 and len(doc["results"]) == 12
+    for c in cells:
+        assert set(c) == {"scenario", "controller", "trials", "survived", "survival",
+                          "survival_ci95"}
+        assert c["trials"] == 4 and c["survival"] == c["survived"] / 4
+        lo, hi = c["survival_ci95"]
+        assert 0 <= lo <= c["survival"] <= hi <= 1
+    by = {(c["scenario"], c["controller"]): c["survival"] for c in cells}
+    # the paper's matrix under realistic sensors: pid and mtte fall on the ice, proposed stays up
+    for scenario in ("acceleration", "deceleration"):
+        assert by[(scenario, "proposed")] == 1.0
+        assert by[(scenario, "pid")] == 0.0 and by[(scenario, "mtte")] == 0.0
+    printed = capsys.readouterr().out
+    assert "realistic sensors (4 seeded trials per cell)" in printed
+    assert doc["configuration"]["realistic_sensors"]["counts_per_rev"] == 4096.0
+    assert np.isfinite(doc["realistic_wall_time_s"])
