@@ -51,6 +51,10 @@ def parse(argv):
     ap.add_argument("--init", default="paper", choices=("paper",))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--lr", type=float, default=0.05)
+    ap.add_argument("--estimator-gradients", default="off", choices=("on", "off"),
+                    help="reverse mode through the difference estimators ω̇, θ̈, V̇ (on), or treat "
+                         "them as measured constants (off, default: the full pathwise gradient "
+                         "explodes on noisy sensors)")
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--quick", action="store_true", help="a tiny run for tests")
     ap.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)
@@ -84,10 +88,12 @@ def main(argv=None):
     quick = args.quick
     steps_sim = 1500 if quick else 6000  # compiled horizon, periods
     dist = mc.Distributions()
-    base = f32(paper_controller("proposed", model=robot))
+    keep = 1.0 if args.estimator_gradients == "on" else 0.0
+    base = f32(paper_controller("proposed", model=robot, estimator_gradients=keep))
     u0 = f32(tu.from_controller(paper_controller("proposed", model=robot)))
     optimizer = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(args.lr))
     config = {"steps": args.steps, "batch": args.batch, "seed": args.seed, "lr": args.lr,
+              "estimator_gradients": args.estimator_gradients,
               "quick": quick, "horizon_periods": steps_sim, "robot": robot._asdict(),
               "weights": tu.LossWeights()._asdict(), "init": args.init,
               "distributions": dist._asdict()}

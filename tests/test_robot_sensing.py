@@ -20,6 +20,7 @@ from twipjax.control.controller import (
     wheel_rate_estimate,
 )
 from twipjax.control.frozen import FrozenController, config_from_params
+from twipjax.dynamics import longitudinal as lon
 from twipjax.dynamics.params import paper_robot
 from twipjax.dynamics.sensors import Measurement, realistic_sensors
 from twipjax.scenarios import paper_scenario
@@ -204,3 +205,24 @@ def test_bad_reconstruction_settings_are_refused():
         paper_controller("proposed", encoder_period=-1.0)
     with pytest.raises(ValueError, match="encoder_period"):
         paper_controller("proposed", encoder_period=math.nan)
+
+
+def test_estimator_gradients_switch_changes_reverse_mode_only():
+    """``estimator_gradients = 0`` treats ω̇, θ̈, V̇ as measured constants in reverse mode: the
+    forward law is bit-identical, the gradient w.r.t. the plant state differs."""
+    data, _ = paper_scenario("acceleration", P, duration=0.6)
+    sens = realistic_sensors()
+
+    def final_pitch(scale, keep):
+        c = paper_controller("proposed", estimator_gradients=keep)
+        c = c._replace(gains=c.gains * scale)
+        tr = sim.simulate("longitudinal", lon.rolling_state(P), data.reference, P, data.surface,
+                          c, sens, jax.random.PRNGKey(0))
+        return tr.pitch[-1], tr.torque
+
+    (p1, t1), (p0, t0) = (jax.jit(lambda k=k: final_pitch(1.0, k))() for k in (1.0, 0.0))
+    np.testing.assert_array_equal(np.asarray(t1), np.asarray(t0))  # same forward, bit for bit
+    g1, g0 = (float(jax.jit(jax.grad(lambda s, k=k: final_pitch(s, k)[0]))(1.0)) for k in (1.0, 0.0))
+    assert np.isfinite(g1) and np.isfinite(g0) and g1 != g0
+    with pytest.raises(ValueError, match="estimator_gradients"):
+        paper_controller("proposed", estimator_gradients=0.5)

@@ -112,3 +112,23 @@ def test_remat_gives_the_same_loss_and_gradient():
     np.testing.assert_allclose(remat[0], plain[0], rtol=1e-12)
     np.testing.assert_allclose(tu.flatten(remat[1]), tu.flatten(plain[1]), rtol=1e-9, atol=1e-14)
     assert np.any(tu.flatten(plain[1]) != 0)
+
+
+def test_batch_gradient_leaves_out_non_finite_examples(monkeypatch):
+    """One example whose gradient overflows must not cost the whole update."""
+    u = tu.from_controller(paper_controller("proposed"))
+
+    def fake_loss(i, v, *args):
+        scale = jnp.where(i == 1, jnp.nan, i + 1.0)  # example 1 has a NaN loss and gradient
+        return scale * jnp.sum(v.log_neg_gains)
+
+    monkeypatch.setattr(tu, "example_loss", fake_loss)
+    loss, grads, dropped = tu.batch_value_and_grad(u, jnp.arange(3), None, 0, None, None, 1, 1,
+                                                   0.0, 0.0)
+    assert int(dropped) == 1
+    total = float(jnp.sum(u.log_neg_gains))
+    assert float(loss) == pytest.approx((1.0 + 3.0) / 2 * total)  # examples 0 and 2 only
+    np.testing.assert_allclose(grads.log_neg_gains, np.full(4, 2.0))  # mean of 1 and 3
+    _, _, all_bad = tu.batch_value_and_grad(u, jnp.array([1, 1]), None, 0, None, None, 1, 1, 0.0,
+                                            0.0)
+    assert int(all_bad) == 2

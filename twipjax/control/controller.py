@@ -81,6 +81,7 @@ from __future__ import annotations
 import math
 from typing import Any, NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -140,6 +141,9 @@ class ControllerParams(NamedTuple):
     switching: SwitchingParams = PLAIN_SWITCH  # the proposed limiter's switch
     wheel_rate_source: Any = WHEEL_RATE_SOURCES["gyro"]  # () int, WHEEL_RATE_SOURCES[name]
     encoder_period: Any = ENCODER_PERIOD  # () rad, encoder wrap period (0: none)
+    # () 1: reverse mode differentiates through the difference estimators (ω̇, θ̈, V̇); 0: treats
+    # their values as constants (stop_gradient). The forward law is the same either way.
+    estimator_gradients: Any = 1.0
 
 
 class Reference(NamedTuple):
@@ -282,11 +286,14 @@ def validate_controller(params: ControllerParams) -> ControllerParams:
     period = scalar("encoder_period")
     if period < 0:
         raise ValueError(f"controller field 'encoder_period': must be >= 0 rad, got {period}")
+    keep = scalar("estimator_gradients")
+    if keep not in (0.0, 1.0):
+        raise ValueError(f"controller field 'estimator_gradients': 0 or 1, got {keep}")
     return ControllerParams(
         gains=gains, yaw_gains=yaw, eta_threshold=eta, alpha=alpha, temperature=temperature,
         filter_time_constant=tau_f, mtt_slew_rate=slew, dt=dt, mode=int(mode),
         model=validate_robot(params.model), switching=switching, wheel_rate_source=int(source),
-        encoder_period=period,
+        encoder_period=period, estimator_gradients=keep,
     )
 
 
@@ -443,6 +450,13 @@ def controller_step(state: ControllerState, measurement: Measurement, reference:
     v_dot_raw = est.chassis_acceleration(
         measurement.imu_acc, measurement.pitch, measurement.pitch_rate, pitch_acc_raw, model.l_imu)
     chassis_acc = state.chassis_acc + beta * (v_dot_raw - state.chassis_acc)
+    # Reverse mode only: optionally treat the twice-differenced signals as measured constants.
+    # Their derivative w.r.t. the plant state carries 1/dt² (1e6 at 1 kHz); through the switch and
+    # eq. (12) it makes backward cotangents explode on noisy sensors (module docstring).
+    keep = params.estimator_gradients
+    wheel_acc, pitch_acc, chassis_acc, pitch_acc_raw = (
+        keep * x + (1.0 - keep) * jax.lax.stop_gradient(x)
+        for x in (wheel_acc, pitch_acc, chassis_acc, pitch_acc_raw))
     eta = est.slip_indicator(chassis_acc, wheel_acc, model.r, model.wheel_acc_max)
 
     # Baseline (Case 1): PD on pitch, PI on velocity, PI on yaw rate.
