@@ -170,8 +170,14 @@ def main(argv=None):
 
     # Freeze ---------------------------------------------------------------------------------
     final_loss = next((h["loss"] for h in reversed(history) if h["loss"] is not None), None)
+    # Fields the run never tunes are frozen from the float64 reference controller, so the file
+    # holds 0.001 s and 2π exactly rather than their float32 roundings.
+    exact = paper_controller("proposed", model=robot)
     frozen = FrozenController(config_from_params(
-        jax.tree.map(np.asarray, tuned)._replace(mode=2, model=robot),
+        jax.tree.map(np.asarray, tuned)._replace(
+            mode=2, model=robot, dt=exact.dt, encoder_period=exact.encoder_period,
+            mtt_slew_rate=exact.mtt_slew_rate, filter_time_constant=exact.filter_time_constant,
+            yaw_gains=exact.yaw_gains),
         {"source": f"experiments/tune.py ({args.steps} steps, batch {args.batch})",
          "loss": final_loss, "seed": args.seed, "git_commit": git_commit()}))
     frozen.save(args.out / "frozen_controller.json")
