@@ -34,8 +34,8 @@ from linear_analysis import plot_step_response  # noqa: E402
 from twipjax.control.controller import paper_controller  # noqa: E402
 from twipjax.dynamics.sensors import realistic_sensors  # noqa: E402
 from twipjax.jsonio import atomic_write_json  # noqa: E402
-from twipjax.optimize.monte_carlo import wilson_interval  # noqa: E402
 from twipjax.optimize import reproduce  # noqa: E402
+from twipjax.optimize.monte_carlo import wilson_interval  # noqa: E402
 from twipjax.optimize.outcomes import outcome  # noqa: E402
 from twipjax.optimize.paper_outcomes import PAPER_REPORTED  # noqa: E402
 from twipjax.scenarios import DURATION, SCENARIOS, paper_scenario  # noqa: E402

@@ -35,8 +35,12 @@ from tqdm import tqdm
 sys.path.insert(0, str(Path(__file__).parent))
 from _common import load_robot, provenance  # noqa: E402
 
-from twipjax.control.controller import MODES, WHEEL_RATE_SOURCES, paper_controller  # noqa: E402
-from twipjax.control.controller import params_from_frozen  # noqa: E402
+from twipjax.control.controller import (  # noqa: E402
+    MODES,
+    WHEEL_RATE_SOURCES,
+    paper_controller,
+    params_from_frozen,  # noqa: E402
+)
 from twipjax.control.frozen import FrozenController  # noqa: E402
 from twipjax.jsonio import atomic_write_json, atomic_write_text, read_json  # noqa: E402
 from twipjax.optimize import monte_carlo as mc  # noqa: E402
