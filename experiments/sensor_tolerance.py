@@ -176,11 +176,16 @@ def cliff_table(names, cliffs):
     head = "| channel (unit) | " + " | ".join(f"{b} (gyro / pitch diff.)" for b in bases) + " |"
     rows = [head, "|" + "---|" * (len(bases) + 1)]
 
-    def fmt(entry):
-        v = entry["interpolated"]
-        return "none" if v is None else f"{v:.3g}"
-
     for channel, per in cliffs.items():
+        mildest = st.CHANNELS[channel].levels[0]
+
+        def fmt(entry):
+            v = entry["interpolated"]
+            if v is None:
+                return "none"
+            return "falls at the mildest level" if entry["first_failing_level"] == mildest \
+                else f"{v:.3g}"
+
         cells = [f"{fmt(per[b])} / {fmt(per[b + SOURCES['pitch_difference']])}" for b in bases]
         rows.append(f"| {channel} ({st.CHANNELS[channel].unit}) | " + " | ".join(cells) + " |")
     return "\n".join(rows) + "\n"

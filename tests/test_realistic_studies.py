@@ -98,3 +98,22 @@ def test_main_job_realistic_matrix(tmp_path, capsys):
     assert "realistic sensors (4 seeded trials per cell)" in printed
     assert doc["configuration"]["realistic_sensors"]["counts_per_rev"] == 4096.0
     assert np.isfinite(doc["realistic_wall_time_s"])
+
+
+@pytest.mark.slow
+def test_a_fast_complementary_filter_topples_pid_off_the_step():
+    """The realistic matrix's step_down failures come from the attitude filter: during the 0.17 s
+    flight the accelerometer reads ~0 and at the landing it spikes, and a 0.5 s complementary
+    filter lets that into the pitch. Perfect sensors but that filter: pid falls; with a 2 s
+    filter, or the true pitch, it stays up (measured: max |θ| 13.1° and 7.4°)."""
+    from twipjax.dynamics.params import paper_robot
+    from twipjax.dynamics.sensors import IDEAL_SENSORS
+    from twipjax.optimize import reproduce
+
+    P = paper_robot()
+    jax.config.update("jax_enable_x64", True)
+    _, data, ctrl = reproduce.grid(P, scenarios=("step_down",), controllers=("pid",))
+    run = jax.jit(lambda s: reproduce.simulate_grid_trials(P, data, ctrl, 1, s, 0))
+    fell = {tau: bool(np.asarray(run(IDEAL_SENSORS._replace(attitude_time_constant=tau)).fell)[0, 0])
+            for tau in (0.0, 0.5, 2.0)}
+    assert fell == {0.0: False, 0.5: True, 2.0: False}
