@@ -44,8 +44,8 @@ field                 default                meaning
 The sensors are ``realistic_sensors()`` (gyro bias random walk, 2π-wrapping encoders, torque
 quantisation) with the levels above. The ranges reach at least twice past every controller's
 cliff measured by ``experiments/sensor_tolerance.py`` (the level where its survival on the paper's
-ice drops below 0.5: conventional MTTE at 44 mrad pitch noise, 0.18 rad/s gyro noise and 22 000
-counts per revolution; the proposed law showed none within the tested levels); noise levels are
+ice drops below 0.5: conventional MTTE at 43.7 mrad pitch noise, 0.174 rad/s gyro noise and
+22 500 counts per revolution; the proposed law showed none within the tested levels); noise levels are
 log-uniform, so half the draws lie below the geometric mean of each range. The controller keeps
 the *nominal* robot as its model while the plant is perturbed (model mismatch).
 """
