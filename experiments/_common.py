@@ -34,6 +34,16 @@ def provenance() -> dict:
     }
 
 
+def f32(tree):
+    """A pytree with its floating-point leaves as float32 jax arrays (integer and bool leaves kept)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    return jax.tree.map(lambda x: jnp.asarray(x) if np.asarray(x).dtype.kind in "iub"
+                        else jnp.asarray(x, jnp.float32), tree)
+
+
 def load_robot(path: str | None):
     """The paper's robot, or a robot JSON document (``twipjax.robot`` schema)."""
     return paper_robot() if path is None else robot_from_dict(read_json(path))

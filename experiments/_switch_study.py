@@ -25,8 +25,8 @@ import optax
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import git_commit  # noqa: E402
-from tune import f32, schedules  # noqa: E402
+from _common import f32, git_commit  # noqa: E402
+from tune import schedules  # noqa: E402
 
 from twipjax.control.controller import (  # noqa: E402
     SwitchingParams,

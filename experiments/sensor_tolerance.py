@@ -28,12 +28,11 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import load_robot, provenance  # noqa: E402
+from _common import f32, load_robot, provenance  # noqa: E402
 
 from twipjax.control.controller import (  # noqa: E402
     MODES,
@@ -89,10 +88,6 @@ def levels_of(quick):
              for n, c in st.CHANNELS.items() if not quick or n in st.QUICK_LEVELS}
     return chans
 
-
-def f32(tree):
-    return jax.tree.map(lambda x: jnp.asarray(x) if np.asarray(x).dtype.kind in "iub"
-                        else jnp.asarray(x, jnp.float32), tree)
 
 
 def run_all(args, ctrls, robot, out):

@@ -29,7 +29,7 @@ import optax
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import git_commit, load_robot, provenance  # noqa: E402
+from _common import f32, git_commit, load_robot, provenance  # noqa: E402
 
 from twipjax.control.controller import paper_controller  # noqa: E402
 from twipjax.control.frozen import FrozenController, config_from_params  # noqa: E402
@@ -65,10 +65,6 @@ def parse(argv):
         ap.error("--steps and --batch must be positive")
     return args
 
-
-def f32(tree):
-    return jax.tree.map(lambda x: jnp.asarray(x) if np.asarray(x).dtype.kind in "iub"
-                        else jnp.asarray(x, jnp.float32), tree)
 
 
 def schedules(k, total, horizon_steps, quick):

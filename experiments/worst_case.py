@@ -31,7 +31,7 @@ import optax
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import load_robot, provenance  # noqa: E402
+from _common import f32, load_robot, provenance  # noqa: E402
 
 from twipjax.control.controller import MODES, paper_controller  # noqa: E402
 from twipjax.jsonio import atomic_write_json, atomic_write_text  # noqa: E402
@@ -70,10 +70,6 @@ def parse(argv):
         ap.error(str(e))
     return args
 
-
-def f32(tree):
-    return jax.tree.map(lambda x: jnp.asarray(x) if np.asarray(x).dtype.kind in "iub"
-                        else jnp.asarray(x, jnp.float32), tree)
 
 
 def smallest_mu(names, robot, quick):

@@ -1,14 +1,13 @@
 import json
 import math
-import shutil
 import subprocess
 import sys
 
+import c_harness
 import jax
 import numpy as np
 import pytest
 
-from twipjax.control.c_export import c_header
 from twipjax.control.controller import paper_controller
 from twipjax.control.frozen import FrozenConfig, FrozenController, config_from_params
 from twipjax.dynamics.params import paper_robot
@@ -56,43 +55,14 @@ def test_equivalent_to_the_jax_exact_controller(paper_grid_run):
 
 
 def test_c_port_matches_the_python_runtime(paper_grid_run, tmp_path):
-    cc = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
-    if cc is None:
-        pytest.skip("no C compiler (cc/gcc/clang) on PATH: the C99 port is not checked")
-    harness = r"""
-#include <stdio.h>
-#include "twip_controller.h"
-int main(void) {
-    twip_state s; twip_inputs in; twip_outputs o; double r0, r1;
-    if (scanf("%lf %lf", &r0, &r1) != 2) return 2;
-    twip_reset(&s, r0, r1);
-    while (scanf("%lf %lf %lf %lf %lf %lf %lf %lf %lf %lf %lf", &in.v_ref, &in.yaw_rate_ref,
-                 &in.wheel_angle[0], &in.wheel_angle[1], &in.pitch, &in.pitch_rate, &in.yaw_rate,
-                 &in.imu_ax, &in.imu_az, &in.torque[0], &in.torque[1]) == 11) {
-        twip_step(&s, &in, &o);
-        printf("%.17g %.17g %d\n", o.torque[0], o.torque[1], o.fault);
-    }
-    return 0;
-}
-"""
-    binaries = {}
-    for mode in ("pid", "mtte", "proposed"):
-        d = tmp_path / mode
-        d.mkdir()
-        (d / "twip_controller.h").write_text(c_header(FrozenController.paper(mode).config))
-        (d / "main.c").write_text(harness)
-        subprocess.run([cc, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic",
-                        str(d / "main.c"), "-lm", "-o", str(d / "run")], check=True)
-        binaries[mode] = d / "run"
+    binaries = {mode: c_harness.compile_controller(FrozenController.paper(mode).config,
+                                                   tmp_path / mode)
+                for mode in ("pid", "mtte", "proposed")}
     for name, mode, inputs, _, rates in recorded_sequences(paper_grid_run):
-        text = f"{float(rates[0])!r} {float(rates[1])!r}\n" + "\n".join(" ".join(repr(float(v)) for v in row)
-                                                            for row in inputs)
-        res = subprocess.run([str(binaries[mode])], input=text, capture_output=True, text=True,
-                             check=True)
-        c_out = np.loadtxt(res.stdout.splitlines())
-        assert c_out.shape == (len(inputs), 3)
-        assert not c_out[:, 2].any()
-        np.testing.assert_allclose(c_out[:, :2], run_python(mode, inputs, rates), rtol=EQUIV_RTOL,
+        c_torques, faults = c_harness.run_binary(binaries[mode], inputs, rates)
+        assert c_torques.shape == (len(inputs), 2)
+        assert not faults.any()
+        np.testing.assert_allclose(c_torques, run_python(mode, inputs, rates), rtol=EQUIV_RTOL,
                                    atol=EQUIV_ATOL, err_msg=f"{name}/{mode}")
 
 

@@ -60,8 +60,10 @@ def test_sensor_tolerance_quick_run_and_resume(tmp_path, capsys):
     # keeps the proposed law up with the gyro reconstruction, not with pitch differencing, and
     # pid falls on the paper's ice with perfect sensors already.
     target = doc["target"]["survival"]
+    assert "tuned" in names  # experiments/frozen_tuned/default.json is picked up by default
     for profile in ("acceleration", "deceleration"):
         assert target["proposed"][profile]["survival"] >= 0.9
+        assert target["tuned"][profile]["survival"] >= 0.9
         assert target["proposed/pitch_diff"][profile]["survival"] < 0.9
     assert doc["cliffs"]["pitch_noise"]["pid"]["first_failing_level"] == 0.0
     # 1024-count encoders alone make conventional MTTE fall (the paper's Case 2)
@@ -117,3 +119,18 @@ def test_a_fast_complementary_filter_topples_pid_off_the_step():
     fell = {tau: bool(np.asarray(run(IDEAL_SENSORS._replace(attitude_time_constant=tau)).fell)[0, 0])
             for tau in (0.0, 0.5, 2.0)}
     assert fell == {0.0: False, 0.5: True, 2.0: False}
+
+
+def test_the_shipped_tuned_controller_loads_as_the_gyro_law():
+    from twipjax.control.frozen import FrozenController
+
+    ctrl = FrozenController.load(ROOT / "experiments" / "frozen_tuned" / "default.json")
+    c = ctrl.config
+    assert c.mode == "proposed" and c.wheel_rate_source == "gyro"
+    assert c.dt == 1e-3 and c.encoder_period == 2 * np.pi  # exact, not float32 roundings
+    assert c.provenance["source"].startswith("experiments/tune.py")
+    assert c.eta_threshold > 0.1  # tuned later than the paper's switch (README: 0.297)
+    ctrl.reset()
+    for _ in range(10):  # upright at rest on a robot: finite, no fault
+        tl, tr = ctrl.step(0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 0.0, -c.robot["g"], 0.0, 0.0)
+    assert ctrl.last_info["fault"] is None and abs(tl) < 1e-9 and abs(tr) < 1e-9

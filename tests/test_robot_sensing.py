@@ -2,16 +2,14 @@
 the way a robot feeds it (realistic sensors), in JAX, the Python runtime and the C header."""
 
 import math
-import shutil
-import subprocess
 
+import c_harness
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from twipjax import sim
-from twipjax.control.c_export import c_header
 from twipjax.control.controller import (
     WHEEL_RATE_SOURCES,
     init_state,
@@ -26,45 +24,11 @@ from twipjax.dynamics.sensors import Measurement, realistic_sensors
 from twipjax.scenarios import paper_scenario
 
 P = paper_robot()
-HARNESS = r"""
-#include <stdio.h>
-#include "twip_controller.h"
-int main(void) {
-    twip_state s; twip_inputs in; twip_outputs o; double r0, r1;
-    if (scanf("%lf %lf", &r0, &r1) != 2) return 2;
-    twip_reset(&s, r0, r1);
-    while (scanf("%lf %lf %lf %lf %lf %lf %lf %lf %lf %lf %lf", &in.v_ref, &in.yaw_rate_ref,
-                 &in.wheel_angle[0], &in.wheel_angle[1], &in.pitch, &in.pitch_rate, &in.yaw_rate,
-                 &in.imu_ax, &in.imu_az, &in.torque[0], &in.torque[1]) == 11) {
-        twip_step(&s, &in, &o);
-        printf("%.17g %.17g %d\n", o.torque[0], o.torque[1], o.fault);
-    }
-    return 0;
-}
-"""
 EQUIV = 1e-9  # N·m (relative and absolute); measured agreement is ~1e-14
 
 
-def c_compiler():
-    cc = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
-    if cc is None:
-        pytest.skip("no C compiler (cc/gcc/clang) on PATH: the C99 port is not checked")
-    return cc
-
-
 def run_c(config, inputs, rates, tmp_path, tag):
-    cc = c_compiler()
-    d = tmp_path / tag
-    d.mkdir()
-    (d / "twip_controller.h").write_text(c_header(config))
-    (d / "main.c").write_text(HARNESS)
-    subprocess.run([cc, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic",
-                    str(d / "main.c"), "-lm", "-o", str(d / "run")], check=True)
-    text = f"{float(rates[0])!r} {float(rates[1])!r}\n" + "\n".join(
-        " ".join(repr(float(v)) for v in row) for row in inputs)
-    res = subprocess.run([str(d / "run")], input=text, capture_output=True, text=True, check=True)
-    out = np.loadtxt(res.stdout.splitlines()).reshape(-1, 3)
-    return out[:, :2], out[:, 2].astype(int)
+    return c_harness.run_c(config, inputs, rates, tmp_path / tag)
 
 
 def run_python(config, inputs, rates):
