@@ -63,8 +63,10 @@ def parse_args(argv):
     ap.add_argument("--robot", default=None)
     ap.add_argument("--no-figures", action="store_true")
     args = ap.parse_args(argv)
-    args.trials = args.trials or (8 if args.quick else 64)
-    args.duration = args.duration or (4.0 if args.quick else 8.0)
+    if args.trials is None:
+        args.trials = 8 if args.quick else 64
+    if args.duration is None:
+        args.duration = 4.0 if args.quick else 8.0
     if args.trials <= 0 or args.duration <= 0:
         ap.error("--trials and --duration must be positive")
     return args
