@@ -32,7 +32,7 @@ from _common import load_robot, provenance  # noqa: E402
 from linear_analysis import plot_step_response  # noqa: E402
 
 from twipjax.control.controller import paper_controller  # noqa: E402
-from twipjax.dynamics.sensors import realistic_sensors  # noqa: E402
+from twipjax.dynamics.sensors import realistic_sensors, validate_sensors  # noqa: E402
 from twipjax.jsonio import atomic_write_json  # noqa: E402
 from twipjax.optimize import reproduce  # noqa: E402
 from twipjax.optimize.monte_carlo import wilson_interval  # noqa: E402
@@ -49,8 +49,9 @@ def realistic_matrix(robot, cases, data, ctrl, plant, trials, seed):
     """The twelve cells under ``realistic_sensors()``, ``trials`` seeded runs each."""
     if trials == 0:
         return []
-    run = jax.jit(lambda d, c: reproduce.simulate_grid_trials(robot, d, c, trials,
-                                                              realistic_sensors(), seed, plant))
+    sensors = validate_sensors(realistic_sensors())
+    run = jax.jit(lambda d, c: reproduce.simulate_grid_trials(robot, d, c, trials, sensors, seed,
+                                                              plant))
     summary = jax.block_until_ready(run(data, ctrl))
     survived = ~(np.asarray(summary.fell) | np.asarray(summary.diverged))
     out = []

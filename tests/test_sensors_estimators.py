@@ -229,3 +229,17 @@ def test_accelerometer_tilt_is_atan2_of_the_specific_force():
     np.testing.assert_allclose(jax.vmap(accelerometer_pitch)(jnp.stack([fx, fz], 1)),
                                np.arctan2(-fx, fz), atol=1e-7)
     assert float(accelerometer_pitch(jnp.zeros(2))) == 0.0  # free fall: bounded
+
+
+@pytest.mark.parametrize("field,value,match", [
+    ("gyro_noise", -0.1, ">= 0"), ("pitch_noise", float("nan"), "finite"),
+    ("imu_delay", 1.5, "whole periods"), ("encoder_delay", 4.0, "whole periods"),
+    ("torque_gain_error", -1.0, "> -1"), ("counts_per_rev", "many", "a number"),
+])
+def test_bad_sensor_configurations_are_refused(field, value, match):
+    from twipjax.dynamics.sensors import validate_sensors
+
+    with pytest.raises(ValueError, match=match):
+        validate_sensors(realistic_sensors()._replace(**{field: value}))
+    ok = validate_sensors(realistic_sensors()._replace(gyro_bias=-0.01))  # biases may be negative
+    assert ok.gyro_bias == -0.01 and validate_sensors(IDEAL_SENSORS) == IDEAL_SENSORS

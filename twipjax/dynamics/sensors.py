@@ -121,6 +121,34 @@ class SensorState(NamedTuple):
 IDEAL_SENSORS = SensorConfig()
 """Perfect, undelayed sensors (the paper's simulation)."""
 
+_SIGNED = ("accel_bias", "gyro_bias", "pitch_bias", "torque_bias", "torque_gain_error")
+_DELAYS = ("imu_delay", "encoder_delay", "torque_delay")
+
+
+def validate_sensors(config: SensorConfig) -> SensorConfig:
+    """Check a concrete configuration before any jit; raise ``ValueError`` naming the field.
+
+    Every field finite; noise levels, resolutions, periods and time constants >= 0; delays whole
+    periods in [0, MAX_DELAY]; ``torque_gain_error`` > −1 (the reading keeps its sign).
+    """
+    values = {}
+    for name in SensorConfig._fields:
+        raw = getattr(config, name)
+        try:
+            v = float(raw)
+        except (TypeError, ValueError):
+            raise ValueError(f"sensor field {name!r}: expected a number, got {raw!r}") from None
+        if not math.isfinite(v):
+            raise ValueError(f"sensor field {name!r}: must be finite, got {v}")
+        if name not in _SIGNED and v < 0:
+            raise ValueError(f"sensor field {name!r}: must be >= 0, got {v}")
+        if name in _DELAYS and (v != int(v) or v > MAX_DELAY):
+            raise ValueError(f"sensor field {name!r}: whole periods in [0, {MAX_DELAY}], got {v}")
+        values[name] = v
+    if values["torque_gain_error"] <= -1:
+        raise ValueError("sensor field 'torque_gain_error': must be > -1")
+    return SensorConfig(**values)
+
 
 def realistic_sensors() -> SensorConfig:
     """A MEMS-grade set for a 1 kHz loop, with the sources of each figure.

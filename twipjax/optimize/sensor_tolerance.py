@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from twipjax.dynamics.sensors import IDEAL_SENSORS, SensorConfig
+from twipjax.dynamics.sensors import IDEAL_SENSORS, SensorConfig, validate_sensors
 from twipjax.optimize import monte_carlo as mc
 
 
@@ -66,7 +66,7 @@ def channel_sensors(channel: str, level: float, base: SensorConfig = IDEAL_SENSO
     level = float(level)
     if not math.isfinite(level) or level < 0:
         raise ValueError(f"channel {channel!r}: level must be finite and >= 0, got {level}")
-    return base._replace(**{f: level for f in CHANNELS[channel].fields})
+    return validate_sensors(base._replace(**{f: level for f in CHANNELS[channel].fields}))
 
 
 def paper_ice(scenario: str) -> mc.Distributions:
