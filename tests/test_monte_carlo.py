@@ -106,7 +106,7 @@ def test_survival_is_monotone_in_friction():
 def test_proposed_beats_pid_and_mtte_on_the_papers_ice(scenario, length):
     dist = mc.distributions_from_dict({**PAPER_ICE, "patch_length": length})
     run = jax.jit(lambda idx: mc.run_chunk(idx, 2, dist, P, CTRLS, scenario=scenario))
-    _, o = run(jnp.arange(2000))
+    _, o = run(jnp.arange(512))  # the gaps (README: 0.17 / 0.44 / 0.91) dwarf ±0.045 at n = 512
     stats = mc.summarize(outcomes_of(o), NAMES)
     prop = stats["proposed"]["survival_wilson95"]
     for other in ("pid", "mtte"):

@@ -89,7 +89,7 @@ def test_quick_tuning_run_resumes_bit_for_bit(tmp_path):
     b = tmp_path / "interrupted"
     first = _tune(b, "--stop-after", "3")
     assert "run again with --resume" in first.stdout
-    _tune(b, "--resume")
+    _tune(b, "--resume", "--stop-after", "6")  # the checkpoint of step 6, without re-evaluating
     ca = json.loads((a / "checkpoint.json").read_text())
     cb = json.loads((b / "checkpoint.json").read_text())
     assert ca["step"] == cb["step"] == 6

@@ -62,6 +62,14 @@ the raw θ̈. ω̇, θ̈ and V̇ then pass through the same first-order low-pass
 *measured* motor torque of the last period in eq. (10) (the torque that produced the measured
 accelerations).
 
+Gradients through the estimators
+--------------------------------
+ω̇ and θ̈ are differences of differences of the measured state, so their derivative with respect
+to the plant state carries 1/dt² (10⁶ at 1 kHz). Through η, the switch and eq. (12), reverse mode
+then builds cotangents of order 10¹⁴ over a 6 s rollout on noisy sensors, and some overflow
+float32. ``estimator_gradients = 0`` treats ω̇, θ̈ and V̇ as measured constants in reverse mode
+(``stop_gradient``); the forward law is bit-identical either way. The tuning script uses 0.
+
 Starting from rest (a choice the paper leaves open)
 ----------------------------------------------------
 With α = 1 on a gripping surface, eq. (12) returns exactly the torque that produced the measured
