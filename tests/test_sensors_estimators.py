@@ -234,7 +234,7 @@ def test_accelerometer_tilt_is_atan2_of_the_specific_force():
 @pytest.mark.parametrize("field,value,match", [
     ("gyro_noise", -0.1, ">= 0"), ("pitch_noise", float("nan"), "finite"),
     ("imu_delay", 1.5, "whole periods"), ("encoder_delay", 4.0, "whole periods"),
-    ("torque_gain_error", -1.0, "> -1"), ("counts_per_rev", "many", "a number"),
+    ("torque_gain_error", -1.0, "> -1"), ("counts_per_rev", "many", "real scalar"),
 ])
 def test_bad_sensor_configurations_are_refused(field, value, match):
     from twipjax.dynamics.sensors import validate_sensors

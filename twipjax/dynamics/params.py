@@ -77,6 +77,17 @@ def paper_robot(**overrides) -> RobotParams:
     return validate_robot(RobotParams()._replace(**overrides))
 
 
+def finite_scalar(raw, label: str) -> float:
+    """``float(raw)``, or ``ValueError`` starting with ``label`` if it is not a finite real scalar."""
+    try:
+        value = float(raw)
+    except (TypeError, ValueError):
+        raise ValueError(f"{label}: expected a real scalar, got {raw!r}") from None
+    if not math.isfinite(value):
+        raise ValueError(f"{label}: must be finite, got {value}")
+    return value
+
+
 def validate_robot(params: RobotParams) -> RobotParams:
     """Check a concrete ``RobotParams`` before any jit; raise ``ValueError`` naming the field.
 
@@ -87,13 +98,7 @@ def validate_robot(params: RobotParams) -> RobotParams:
         raise ValueError(f"expected RobotParams, got {type(params).__name__}")
     values = {}
     for name in RobotParams._fields:
-        raw = getattr(params, name)
-        try:
-            value = float(raw)
-        except (TypeError, ValueError):
-            raise ValueError(f"robot field {name!r}: expected a real scalar, got {raw!r}") from None
-        if not math.isfinite(value):
-            raise ValueError(f"robot field {name!r}: must be finite, got {value}")
+        value = finite_scalar(getattr(params, name), f"robot field {name!r}")
         if name in _POSITIVE and value <= 0:
             raise ValueError(f"robot field {name!r}: must be > 0, got {value}")
         values[name] = value

@@ -44,7 +44,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from twipjax.dynamics.params import RobotParams
+from twipjax.dynamics.params import RobotParams, finite_scalar
 
 
 class PlantKinematics(NamedTuple):
@@ -133,13 +133,7 @@ def validate_sensors(config: SensorConfig) -> SensorConfig:
     """
     values = {}
     for name in SensorConfig._fields:
-        raw = getattr(config, name)
-        try:
-            v = float(raw)
-        except (TypeError, ValueError):
-            raise ValueError(f"sensor field {name!r}: expected a number, got {raw!r}") from None
-        if not math.isfinite(v):
-            raise ValueError(f"sensor field {name!r}: must be finite, got {v}")
+        v = finite_scalar(getattr(config, name), f"sensor field {name!r}")
         if name not in _SIGNED and v < 0:
             raise ValueError(f"sensor field {name!r}: must be >= 0, got {v}")
         if name in _DELAYS and (v != int(v) or v > MAX_DELAY):
