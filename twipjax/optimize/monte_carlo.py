@@ -259,11 +259,9 @@ def sample_params(key, dist: Distributions, scenario: str = "random") -> SampleP
     )
 
 
-def sample_sensors(p: SampleParams, key=None) -> SensorConfig:
-    """The sensors of one example: ``realistic_sensors()`` with the sampled channel levels.
-
-    ``key`` is unused (kept for callers that pass one): every draw lives in ``p``.
-    """
+def sample_sensors(p: SampleParams) -> SensorConfig:
+    """The sensors of one example: ``realistic_sensors()`` with the sampled channel levels (every
+    draw, signs included, lives in ``p``)."""
     base = realistic_sensors()
     noise = p.noise_scale * p.sensor_noise
     bias = p.bias_scale * p.sensor_bias
@@ -315,11 +313,11 @@ def run_sample(index, seed: int, dist: Distributions, nominal: RobotParams, cont
     """
     evaluate = sim.simulate_summary if evaluate is None else evaluate
     key = jax.random.fold_in(jax.random.PRNGKey(seed), index)
-    k_params, k_sensors, k_noise = jax.random.split(key, 3)
-    p = sample_params(k_params, dist, scenario)
+    k_params, _, k_noise = jax.random.split(key, 3)  # three streams, as before the sensor draws
+    p = sample_params(k_params, dist, scenario)          # moved into sample_params
     robot = perturbed_robot(p, nominal)
     surface = sample_surface(p)
-    sensors = sample_sensors(p, k_sensors) if sensors is None else sensors
+    sensors = sample_sensors(p) if sensors is None else sensors
     if plant == "longitudinal":
         init = longitudinal.rolling_state(robot, pitch=p.initial_pitch, v=p.v_initial)
     elif plant == "full":

@@ -147,7 +147,7 @@ def example_loss(index, u: Unconstrained, base: ControllerParams, seed, dist: mc
                  fields: tuple = PAPER_FIELDS, remat: bool = False):
     """Loss of one sampled example (see the module docstring); ``index`` picks the sample."""
     key = jax.random.fold_in(jax.random.PRNGKey(seed), index)
-    k_params, k_sensors, k_noise = jax.random.split(key, 3)
+    k_params, _, k_noise = jax.random.split(key, 3)  # the same streams as the Monte-Carlo's
     p = mc.sample_params(k_params, dist, scenario)
     robot = mc.perturbed_robot(p, nominal)
     ctrl = to_controller(u, base, fields)._replace(temperature=temperature)
@@ -174,7 +174,7 @@ def example_loss(index, u: Unconstrained, base: ControllerParams, seed, dist: mc
 
     total, _ = sim.simulate_reduce(
         "longitudinal", init, reference, steps, robot, mc.sample_surface(p), ctrl, reduce,
-        (jnp.zeros(()), jnp.zeros(())), mc.sample_sensors(p, k_sensors), k_noise,
+        (jnp.zeros(()), jnp.zeros(())), mc.sample_sensors(p), k_noise,
         ContactSmoothing(friction=friction_temperature), remat=remat)
     return total / jnp.maximum(jnp.minimum(horizon, steps), 1)
 
