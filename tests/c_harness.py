@@ -1,6 +1,7 @@
 """The C99 port's test harness: compile ``twip_controller.h`` for a frozen configuration and run it
 on a measurement sequence (shared by the frozen-runtime and robot-sensing tests)."""
 
+import os
 import shutil
 import subprocess
 
@@ -28,10 +29,14 @@ int main(void) {
 
 
 def c_compiler():
-    """The system C compiler; a reported skip (with the reason) if there is none."""
+    """The system C compiler; a reported skip (with the reason) if there is none, and a failure
+    where ``TWIPJAX_REQUIRE_CC=1`` (CI installs one, so there the C99 port is always checked)."""
     cc = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
     if cc is None:
-        pytest.skip("no C compiler (cc/gcc/clang) on PATH: the C99 port is not checked")
+        reason = "no C compiler (cc/gcc/clang) on PATH: the C99 port is not checked"
+        if os.environ.get("TWIPJAX_REQUIRE_CC") == "1":
+            pytest.fail(reason + " (TWIPJAX_REQUIRE_CC=1)")
+        pytest.skip(reason)
     return cc
 
 

@@ -10,14 +10,13 @@ import pytest
 from twipjax import sim
 from twipjax.control.controller import Reference, paper_controller
 from twipjax.control.frozen import FrozenController
-from twipjax.dynamics import full
+from twipjax.dynamics import full, mjx_plant
 from twipjax.dynamics.mjcf import mj_model
 from twipjax.dynamics.params import paper_robot
 from twipjax.dynamics.surface import ICE, Patch, make_surface
 from twipjax.scenarios import paper_scenario, stack
 
 pytestmark = pytest.mark.mjx
-mjx_plant = pytest.importorskip("twipjax.dynamics.mjx_plant")
 P = paper_robot()
 FLOOR_PITCH_TOL = 5e-4  # rad: analytic vs MJX, 1 s of small motions on the floor
 FLOOR_SPEED_TOL = 1e-3  # m/s

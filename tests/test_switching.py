@@ -1,9 +1,9 @@
 """The switch variants (plain, hysteresis, filtered, blend, friction-adaptive) and their metrics."""
 
 import math
-import shutil
 import subprocess
 
+import c_harness
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -108,7 +108,6 @@ def _inputs(traj, i):
 
 def test_every_variant_frozen_python_and_c_match_jax(variant_runs, tmp_path):
     names, ctrls, data, traj = variant_runs
-    cc = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
     harness = r"""
 #include <stdio.h>
 #include "twip_controller.h"
@@ -124,6 +123,7 @@ int main(void) {
     return 0;
 }
 """
+    python = {}
     for i, name in enumerate(names):
         inputs = _inputs(traj, i)
         frozen = FrozenController(config_from_params(ctrls[i]))
@@ -135,18 +135,20 @@ int main(void) {
         np.testing.assert_allclose(got, np.asarray(traj.torque[i]), rtol=1e-9, atol=1e-9,
                                    err_msg=name)
         np.testing.assert_allclose(gates, np.asarray(traj.info.limiter[i]), atol=1e-9, err_msg=name)
-        if cc is None:
-            continue
+        python[name] = frozen.config, inputs, np.asarray(got), np.asarray(gates)
+    # after the Python checks: no compiler is a reported skip (with TWIPJAX_REQUIRE_CC=1, a failure)
+    cc = c_harness.c_compiler()
+    for name, (config, inputs, got, gates) in python.items():
         d = tmp_path / name
         d.mkdir()
-        (d / "twip_controller.h").write_text(c_header(frozen.config))
+        (d / "twip_controller.h").write_text(c_header(config))
         (d / "main.c").write_text(harness)
         subprocess.run([cc, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic",
                         str(d / "main.c"), "-lm", "-o", str(d / "run")], check=True)
         text = "\n".join(" ".join(repr(float(v)) for v in row) for row in inputs)
         out = np.loadtxt(subprocess.run([str(d / "run")], input=text, capture_output=True,
                                         text=True, check=True).stdout.splitlines())
-        np.testing.assert_allclose(out[:, :2], np.asarray(got), rtol=1e-9, atol=1e-9, err_msg=name)
+        np.testing.assert_allclose(out[:, :2], got, rtol=1e-9, atol=1e-9, err_msg=name)
         np.testing.assert_allclose(out[:, 2], gates, atol=1e-12, err_msg=name)
 
 
