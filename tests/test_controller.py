@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from twipjax import sim
+from twipjax.control import estimators as est
 from twipjax.control.controller import (
     MODES,
     Reference,
@@ -53,17 +54,36 @@ def test_no_slip_proposed_is_exactly_pid():
     assert float(jnp.max(traj.v[1])) > 1.5  # it did accelerate through the 2 m/s step
 
 
+# τ̂_max (eq. 12, α = 1) minus the torque measured in the same period, on the gripping floor
+# (t < 2 s): measured 6.6e-5 N·m over torques up to 12 N·m on the full model
+FLOOR_MTT_TOL = 7e-4  # N·m
+
+
 def test_ice_outcomes_and_info(ice_runs):
     pid, mtte, proposed = (jax.tree.map(lambda x, i=i: x[i], ice_runs) for i in range(3))
     assert bool(pid.fallen[-1]) and not bool(proposed.fallen[-1])
     assert float(jnp.max(proposed.info.limiter)) == 1.0  # the switch engaged on the ice
     assert float(jnp.max(proposed.info.eta)) > 0.1
     assert float(jnp.max(mtte.info.limiter)) == 1.0 and float(jnp.min(mtte.info.limiter)) == 1.0
-    # the proposed law: pitch input unchanged, velocity input inside ±(|τ̂_max| + ρ dt) when engaged
-    on = proposed.info.limiter > 0.5
-    bound = jnp.abs(proposed.info.tau_max) + 200.0 * 1e-3
-    assert bool(jnp.all(jnp.where(on, jnp.abs(proposed.info.u_vel) <= bound + 1e-12, True)))
-    np.testing.assert_allclose(proposed.info.tau, proposed.info.u_pitch + proposed.info.u_vel)
+    c = paper_controller("proposed")
+    info, meas = proposed.info, proposed.measurement
+    # the pitch input is the PD law of the measured pitch signals, limiter or not
+    np.testing.assert_allclose(info.u_pitch, -c.gains[0] * meas.pitch - c.gains[1] * meas.pitch_rate,
+                               rtol=0, atol=1e-12)
+    # physics of eq. (12): with α = 1 on a gripping surface, τ̂_max is the torque that produced the
+    # measured accelerations, i.e. the measured total torque
+    floor = slice(5, 2000)
+    np.testing.assert_allclose(info.tau_max[floor], jnp.sum(meas.motor_torque[floor], axis=1),
+                               rtol=0, atol=FLOOR_MTT_TOL)
+    # the proposed law: off, the velocity command passes unchanged; on, it is clipped to
+    # ±(|τ̂_max| + ρ dt), reaching the bound exactly where the command exceeds it
+    on = np.asarray(info.limiter) > 0.5
+    bound = np.abs(np.asarray(info.tau_max)) + c.mtt_slew_rate * c.dt
+    cmd, u_vel = np.asarray(info.u_vel_command), np.asarray(info.u_vel)
+    np.testing.assert_array_equal(u_vel[~on], cmd[~on])
+    np.testing.assert_allclose(u_vel[on], np.clip(cmd[on], -bound[on], bound[on]), rtol=0, atol=1e-12)
+    clipped = on & (np.abs(cmd) > bound)
+    assert clipped.sum() > 10  # the limit did act on the ice
 
 
 def test_free_spin_eta_rises_to_one():
@@ -123,33 +143,58 @@ def test_relaxation_converges_to_exact_law(ice_runs):
     np.testing.assert_array_equal(limiter(u_p, u_v, eta, tau_max, c._replace(temperature=0.0)), exact)
 
 
+# d(Σ τ)/dα of the limiter on recorded signals vs a central difference (h = 1e-5): measured
+# relative errors 4e-11 to 3e-10 at α = 0.7 and 1, T = 0 and 0.05
+ALPHA_FD_RTOL = 3e-9
+
+
 def test_limiter_gradients(ice_runs):
-    u_p, u_v, eta, tau_max = _recorded(ice_runs)
+    """d(Σ τ)/d(η*, α) of the proposed limiter on the ice run's recorded signals, with τ̂_max
+    recomputed from α through eq. (12) (τ̂_max's k term is ∝ 1/α)."""
+    proposed = jax.tree.map(lambda x: x[2], ice_runs)
+    i, m = proposed.info, proposed.measurement
     c = paper_controller("proposed")
+    signals = (i.u_pitch, i.u_vel_command, i.eta, i.driving_force, m.pitch, m.pitch_rate, i.pitch_acc)
 
     def total(eta_star, alpha, temperature, signals):
         params = c._replace(eta_threshold=eta_star, alpha=alpha, temperature=temperature)
-        # τ̂_max depends on α through eq. (12): recompute it from α = 1 (it is ∝ 1/α in its k term)
-        def one(a, b, e, m):
-            return plain_limiter(a, b, e, m, params)[0]
+
+        def one(a, b, e, force, pitch, pitch_rate, pitch_acc):
+            tau_max = est.max_transmissible_torque(force, pitch, pitch_rate, pitch_acc, alpha, c.model)
+            return plain_limiter(a, b, e, tau_max, params)[0]
 
         return jnp.sum(jax.vmap(one)(*signals))
 
+    # at the paper's α = 1 the recomputed limiter is the one the closed loop applied
+    np.testing.assert_allclose(total(0.1, 1.0, 0.0, signals), jnp.sum(i.tau), rtol=1e-13)
+    f = jax.jit(total)
     grad = jax.jit(jax.grad(total, argnums=(0, 1)))
-    slip = (u_p, u_v, eta, tau_max)
-    g_smooth = grad(0.1, 1.0, 0.05, slip)
-    assert all(bool(jnp.isfinite(g)) for g in g_smooth)
-    assert abs(float(g_smooth[0])) > 1e-3  # η* matters during the slip event
-    g_exact = grad(0.1, 1.0, 0.0, slip)
-    assert all(bool(jnp.isfinite(g)) for g in g_exact)  # no NaN in the exact law
-    assert float(g_exact[0]) == 0.0  # a hard threshold has no gradient in η*
-    quiet = tuple(x[:2000] for x in slip)  # t < 2 s: on the floor, far from the switching surface
-    assert float(jnp.max(eta[:2000])) < 0.1
+    h = 1e-5
+    for temperature in (0.05, 0.0):
+        for alpha in (1.0, 0.7):
+            g = grad(0.1, alpha, temperature, signals)
+            assert all(bool(jnp.isfinite(x)) for x in g)  # no NaN in the exact law either
+            fd = (f(0.1, alpha + h, temperature, signals)
+                  - f(0.1, alpha - h, temperature, signals)) / (2 * h)
+            assert abs(float(g[1])) > 100.0  # α really enters, through τ̂_max while clipped
+            np.testing.assert_allclose(g[1], fd, rtol=ALPHA_FD_RTOL, err_msg=(temperature, alpha))
+            if temperature > 0:
+                assert abs(float(g[0])) > 1e-3  # η* matters during the slip event
+            else:
+                assert float(g[0]) == 0.0  # a hard threshold has no gradient in η*
+    quiet = tuple(x[:2000] for x in signals)  # t < 2 s: on the floor, far from the switching surface
+    assert float(jnp.max(i.eta[:2000])) < 0.1
     assert all(float(g) == 0.0 for g in grad(0.1, 1.0, 0.0, quiet))
 
 
+# closed loop, smooth contact and limiter, central differences with h = 1e-6: measured relative
+# errors 2.6e-9 (η*) and 2.0e-8 (α = 0.8)
+CLOSED_LOOP_FD_RTOL = 2e-7
+
+
 def test_closed_loop_gradients_through_a_slip_event():
-    """d(loss)/d(η*, α) of a 1-s rollout on ice, smooth contact and limiter: finite and non-zero."""
+    """d(loss)/d(η*, α) of a 1-s rollout on ice, smooth contact and limiter, against finite
+    differences; the exact law's gradients are finite."""
     ice = make_surface([Patch(-10.0, 100.0, *ICE)])
     n = 1000
     ref = Reference(jnp.full(n, 2.0), jnp.zeros(n))
@@ -162,8 +207,13 @@ def test_closed_loop_gradients_through_a_slip_event():
         return jnp.mean(traj.pitch**2) + jnp.mean(traj.slip**2)
 
     g = jax.jit(jax.grad(loss, argnums=(0, 1)))
-    smooth = g(0.1, 1.0, 0.05, 0.02)
+    f = jax.jit(loss)
+    eta0, alpha0, h = 0.1, 0.8, 1e-6
+    smooth = g(eta0, alpha0, 0.05, 0.02)
     assert all(bool(jnp.isfinite(x)) and abs(float(x)) > 1e-8 for x in smooth), smooth
+    fd_eta = (f(eta0 + h, alpha0, 0.05, 0.02) - f(eta0 - h, alpha0, 0.05, 0.02)) / (2 * h)
+    fd_alpha = (f(eta0, alpha0 + h, 0.05, 0.02) - f(eta0, alpha0 - h, 0.05, 0.02)) / (2 * h)
+    np.testing.assert_allclose(smooth, [fd_eta, fd_alpha], rtol=CLOSED_LOOP_FD_RTOL)
     exact = g(0.1, 1.0, 0.0, 0.0)
     assert all(bool(jnp.isfinite(x)) for x in exact), exact
 
@@ -198,7 +248,13 @@ def test_full_model_solo_wheel_yaw_loop_splits_torque():
     data, _ = paper_scenario("solo_wheel", P, duration=4.0)
     c = paper_controller("proposed")
     traj = jax.jit(lambda: sim.simulate("full", data.initial_state, data.reference, P, data.surface, c))()
+    # the yaw input is the PI law of the measured yaw rate (integral by the rectangle rule)
+    e_yaw = np.asarray(traj.yaw_rate_ref) - np.asarray(traj.measurement.yaw_rate)
+    u_yaw = c.yaw_gains[0] * e_yaw + c.yaw_gains[1] * c.dt * np.cumsum(e_yaw)
+    np.testing.assert_allclose(traj.info.u_yaw, u_yaw, rtol=0, atol=1e-14)  # measured 1.7e-18
+    assert float(np.max(np.abs(traj.torque))) < P.torque_max  # no motor clip: the split is exact
     np.testing.assert_allclose(traj.torque[:, 0] + traj.torque[:, 1], traj.info.tau, atol=1e-12)
-    np.testing.assert_allclose(traj.torque[:, 1] - traj.torque[:, 0], traj.info.u_yaw, atol=1e-12)
+    np.testing.assert_allclose(traj.torque[:, 1] - traj.torque[:, 0], u_yaw, rtol=0,
+                               atol=1e-14)  # measured 8.8e-16
     assert float(jnp.max(jnp.abs(traj.yaw))) < 0.2  # the yaw-rate loop holds the heading
     assert float(jnp.max(traj.info.eta[:, 0])) > float(jnp.max(traj.info.eta[:, 1]))  # left on ice
