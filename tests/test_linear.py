@@ -47,8 +47,12 @@ def test_closed_loop_matches_eigenvalues():
 
 
 def test_routh_agrees_with_roots(key):
-    gains = -jnp.exp(jax.random.uniform(key, (300, 4), minval=-3, maxval=6))
-    gains = gains * jnp.where(jax.random.uniform(key, (300, 4)) < 0.15, -1.0, 1.0)
+    # separate keys for magnitudes and signs, so positive gains span the full magnitude range
+    k_mag, k_sign = jax.random.split(key)
+    gains = -jnp.exp(jax.random.uniform(k_mag, (300, 4), minval=-3, maxval=6))
+    flip = jax.random.uniform(k_sign, (300, 4)) < 0.15
+    gains = gains * jnp.where(flip, -1.0, 1.0)
+    assert float(jnp.max(gains)) > 50.0  # a positive gain far above the old 0.19 ceiling
     routh = jax.vmap(lambda k: linear.is_stabilizing(k, P))(gains)
     for k, r in zip(np.asarray(gains), np.asarray(routh)):
         roots = np.roots(np.asarray(linear.characteristic_polynomial(P, k)))
