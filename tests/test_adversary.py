@@ -5,11 +5,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from twipjax.control.controller import paper_controller
+from twipjax import sim
+from twipjax.control.controller import Reference, paper_controller
+from twipjax.dynamics import longitudinal as lon
 from twipjax.dynamics.params import paper_robot
+from twipjax.dynamics.surface import Patch, make_surface
 from twipjax.optimize import adversary as adv
-from twipjax.optimize import reproduce
-from twipjax.optimize.outcomes import outcome
+from twipjax.scenarios import stack
 
 P = paper_robot()
 
@@ -54,25 +56,52 @@ def test_fall_objective_has_a_useful_gradient():
         > float(value)
 
 
-def test_smallest_mu_k_ordering_on_the_paper_layout():
-    """Exact full model: pid falls at μ_k 0.08 and survives 0.2; proposed survives 0.04."""
-    runs = []
-    for mu, mode in ((0.08, "pid"), (0.2, "pid"), (0.04, "proposed")):
-        cases, data, ctrl = reproduce.grid(P, scenarios=("acceleration",), controllers=(mode,),
-                                           ice=(2 * mu, mu))
-        runs.append((data, ctrl))
-    data = jax.tree.map(lambda *x: jnp.concatenate(x), *[r[0] for r in runs])
-    ctrl = jax.tree.map(lambda *x: jnp.concatenate(x), *[r[1] for r in runs])
-    o = jax.jit(lambda d, c: jax.vmap(outcome)(reproduce.simulate_grid(P, d, c)))(data, ctrl)
-    assert np.asarray(o.fell).tolist() == [True, False, False]
+MU_GRID = (0.03, 0.05, 0.08, 0.1, 0.13, 0.2, 0.3, 0.5)
 
 
-def test_exact_check_of_a_pid_falling_surface():
-    """A long patch from 0.92 m (the study's worst pid layout) at μ_k 0.09 makes pid fall in the
-    exact longitudinal model; the same layout at μ_k 0.3 does not."""
-    box = adv.SurfaceBox(mu_k=(0.08, 0.6))
+def test_exact_outcome_is_monotone_in_mu_k_and_proposed_beats_pid():
+    """Exact longitudinal model, one patch over the whole run: a lower μ_k can only make pid fall
+    (the fallen set is a prefix of the grid, and both outcomes occur on it), and the proposed
+    controller survives every μ_k of the grid, including those where pid falls."""
+    box = adv.SurfaceBox(mu_k=(0.02, 0.6))
+    start, length = box.patch_start[0], box.patch_length[1]
+
+    def sweep(mode):
+        c = paper_controller(mode)
+        return jax.jit(jax.vmap(lambda mu: adv.exact_summary(
+            adv.SurfaceParams(jnp.asarray(start), jnp.asarray(length), mu), box, "acceleration", c,
+            P, 6000)))(jnp.asarray(MU_GRID))
+
+    pid, proposed = sweep("pid"), sweep("proposed")
+    fell = np.asarray(pid.fell)
+    assert fell[0] and not fell[-1], fell.tolist()
+    assert np.all(np.diff(fell.astype(int)) <= 0), fell.tolist()  # falls only below a threshold
+    assert not np.any(np.asarray(proposed.fell)), np.asarray(proposed.fell).tolist()
+    assert np.all(np.asarray(pid.fall_time)[fell] < 6.0)
+    # a fall is a lean past 50°; a survivor stays far from it
+    assert np.all(np.asarray(pid.max_abs_pitch)[fell] > np.radians(50))
+    assert np.all(np.asarray(proposed.max_abs_pitch) < np.radians(20))
+
+
+def test_exact_summary_is_the_closed_loop_on_that_layout():
+    """``exact_summary`` equals ``simulate_summary`` on the same patch built by ``make_surface``
+    and the acceleration profile written out here; a patch the robot never reaches changes
+    nothing."""
+    box = adv.SurfaceBox(mu_k=(0.02, 0.6))
     c = paper_controller("pid")
-    f = jax.jit(lambda p: adv.exact_summary(p, box, "acceleration", c, P, 6000))
-    fell = [bool(f(adv.SurfaceParams(jnp.asarray(0.92), jnp.asarray(5.42), jnp.asarray(mu))).fell)
-            for mu in (0.09, 0.3)]
-    assert fell == [True, False]
+    steps = 6000
+
+    def reference(t):
+        return Reference(jnp.where(t < 3.0, 1.0, 2.0), jnp.zeros_like(t))
+
+    def direct(surface):
+        return sim.simulate_summary("longitudinal", lon.rolling_state(P), reference, steps, P,
+                                    surface, c)
+
+    layouts = adv.SurfaceParams(jnp.array([1.5, 50.0]), jnp.array([2.5, 2.0]), jnp.array([0.07, 0.05]))
+    got = jax.jit(jax.vmap(lambda p: adv.exact_summary(p, box, "acceleration", c, P, steps)))(layouts)
+    surfaces = stack([make_surface([Patch(1.5, 4.0, 0.07 / box.mu_k_ratio, 0.07)]), make_surface()])
+    want = jax.jit(jax.vmap(direct))(surfaces)
+    assert np.asarray(want.fell).tolist() == [True, False]  # the patch matters; the floor is safe
+    for a, b in zip(got, want):  # the far patch (from 50 m) is the floor
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=0)
