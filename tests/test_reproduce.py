@@ -6,6 +6,7 @@ import jax
 import numpy as np
 import pytest
 
+from twipjax.control.controller import paper_controller
 from twipjax.dynamics.params import paper_robot
 from twipjax.optimize import reproduce
 from twipjax.optimize.outcomes import outcome
@@ -40,15 +41,30 @@ def test_pid_falls_and_proposed_passes_the_ice(paper_grid):
 
 
 def test_step_down_proposed_has_the_smallest_pitch_excursion(paper_grid):
+    """The paper's step_down claim, and why it holds here only as a tie with PID (README): the
+    proposed limit does engage at the landing, but never binds, so its torques are PID's; the
+    conventional MTTE's limit binds and leaves a larger excursion after the edge."""
     index, traj, _ = paper_grid
     edge = paper_scenario("step_down", P)[1].step_x
-    excursion = {}
+    excursion, run = {}, {}
     for mode in reproduce.CONTROLLERS:
         i = index[("step_down", mode)]
-        after = np.asarray(traj.x[i]) >= edge
-        excursion[mode] = float(np.max(np.abs(np.asarray(traj.pitch[i])[after])))
-        assert float(np.asarray(traj.normal_force[i])[after].min()) == 0.0  # it flew
-    assert excursion["proposed"] <= min(excursion.values()) + 1e-12, excursion
+        run[mode] = jax.tree.map(lambda x, i=i: np.asarray(x[i]), traj)
+        after = run[mode].x >= edge
+        excursion[mode] = float(np.max(np.abs(run[mode].pitch[after])))
+        airborne = run[mode].normal_force == 0.0
+        assert airborne.sum() > 100  # it flew (174 ms)
+        assert np.max(np.abs(run[mode].torque[airborne])) < 1.0  # small torques in the air
+        assert excursion[mode] < np.radians(2.5)  # the landing barely disturbs the pitch
+    info = run["proposed"].info
+    on = info.limiter > 0.5
+    assert on.any() and float(info.eta.max()) > 0.1  # free-spinning wheels in the air trip η
+    c = paper_controller("proposed")
+    bound = np.abs(info.tau_max[on]) + c.mtt_slew_rate * c.dt
+    assert np.all(np.abs(info.u_vel_command[on]) <= bound)  # ... but the limit does not bind
+    np.testing.assert_array_equal(run["proposed"].torque, run["pid"].torque)
+    assert np.max(np.abs(run["mtte"].torque - run["pid"].torque)) > 1.0  # MTTE's limit binds
+    assert excursion["proposed"] == excursion["pid"] < excursion["mtte"], excursion
 
 
 def test_documented_deviations_from_the_paper(paper_grid):
@@ -106,8 +122,6 @@ def test_unknown_scenario_and_malformed_files(tmp_path):
 
 
 def test_ice_sweep_builds_the_paper_layout_at_each_friction():
-    from twipjax.control.controller import paper_controller
-
     ctrls = [paper_controller("pid"), paper_controller("proposed")]
     cases, data, ctrl = reproduce.ice_sweep(paper_robot(), "acceleration", ctrls, [0.05, 0.2])
     assert cases == [(0.05, 0), (0.05, 1), (0.2, 0), (0.2, 1)]
