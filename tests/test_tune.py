@@ -14,6 +14,7 @@ from twipjax.control.frozen import FrozenController
 from twipjax.optimize import tuning as tu
 
 ROOT = Path(__file__).resolve().parents[1]
+BIAS_RTOL = 0.3  # pathwise (smooth) vs zeroth-order (exact) directional derivative, see below
 
 
 def test_reparametrisation_holds_the_constraints(key):
@@ -70,7 +71,7 @@ def _tune(out, *extra):
 
 
 @pytest.mark.slow
-def test_quick_tuning_run_resumes_bit_for_bit(tmp_path):
+def test_quick_tuning_run_descends_freezes_and_checks_its_gradient(tmp_path):
     a = tmp_path / "straight"
     _tune(a)
     summary = json.loads((a / "summary.json").read_text())
@@ -85,15 +86,22 @@ def test_quick_tuning_run_resumes_bit_for_bit(tmp_path):
     ctrl = FrozenController.load(a / "frozen_controller.json")
     assert ctrl.config.mode == "proposed" and ctrl.config.provenance["seed"] == 0
     assert ctrl.config.eta_threshold == pytest.approx(summary["tuned"]["eta_threshold"], rel=1e-6)
-    assert all(b["pathwise"] == b["pathwise"] for b in summary["gradient_bias_check"])
-    b = tmp_path / "interrupted"
-    first = _tune(b, "--stop-after", "3")
-    assert "run again with --resume" in first.stdout
-    _tune(b, "--resume", "--stop-after", "6")  # the checkpoint of step 6, without re-evaluating
-    ca = json.loads((a / "checkpoint.json").read_text())
-    cb = json.loads((b / "checkpoint.json").read_text())
-    assert ca["step"] == cb["step"] == 6
-    assert ca["params"] == cb["params"] and ca["opt_state"] == cb["opt_state"]
+    # The pathwise gradient of the smooth loss (final temperatures) against a central difference
+    # of the exact loss, along the gradient and a random direction at both points: the same sign,
+    # and relative differences measured 0.009 to 0.075 (the relaxation's bias, float32); 0.3 is
+    # 4x the largest, tight enough to fail a gradient off by a factor 1.4 or of the wrong sign.
+    checks = summary["gradient_bias_check"]
+    assert len(checks) == 4
+    for b in checks:
+        pathwise, exact = b["pathwise"], b["zeroth_order_exact"]
+        assert np.isfinite(pathwise) and np.isfinite(exact) and exact != 0.0, b
+        assert np.sign(pathwise) == np.sign(exact), b
+        assert abs(pathwise - exact) <= BIAS_RTOL * abs(exact), b
+        if b["direction"] == "gradient":
+            assert pathwise > 0  # along +gradient the exact loss rises too
+    # Resuming bit for bit after a SIGKILL at random moments: tests/test_kill_resume.py.
+    ck = json.loads((a / "checkpoint.json").read_text())
+    assert ck["step"] == 6 and ck["history"] == summary["history"]
 
 
 def test_remat_gives_the_same_loss_and_gradient():
