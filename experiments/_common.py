@@ -44,6 +44,53 @@ def f32(tree):
                         else jnp.asarray(x, jnp.float32), tree)
 
 
+def array_digest(arrays: dict) -> str:
+    """SHA-256 over named arrays (name, dtype, shape and bytes, in sorted name order)."""
+    import hashlib
+
+    import numpy as np
+
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def write_npz_with_digest(path, arrays: dict):
+    """Write ``arrays`` to ``path`` atomically as .npz with a ``sha256`` member over them."""
+    import io
+
+    import numpy as np
+
+    from twipjax.jsonio import atomic_write_bytes
+
+    buf = io.BytesIO()
+    np.savez(buf, sha256=np.array(array_digest(arrays)), **arrays)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def read_npz_with_digest(path) -> dict:
+    """The arrays of a file :func:`write_npz_with_digest` wrote; ``ValueError`` (naming the file
+    and what is wrong) if it is truncated, unreadable, or its contents do not match the digest."""
+    import zipfile
+
+    import numpy as np
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:
+        raise ValueError(f"{path}: unreadable or truncated ({type(e).__name__}: {e})") from None
+    stored = arrays.pop("sha256", None)
+    if stored is None:
+        raise ValueError(f"{path}: no checksum (written by an older twipjax, or damaged)")
+    if str(stored) != array_digest(arrays):
+        raise ValueError(f"{path}: checksum mismatch: the file was modified or damaged")
+    return arrays
+
+
 def load_robot(path: str | None):
     """The paper's robot, or a robot JSON document (``twipjax.robot`` schema)."""
     return paper_robot() if path is None else robot_from_dict(read_json(path))

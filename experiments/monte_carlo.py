@@ -6,8 +6,11 @@
         [--distributions dist.json] [--set field=value ...] [--x64]
 
 One jit, ``vmap`` over the samples of a chunk, the chunk's index array sharded over all local
-devices (``jax.sharding``). Each finished chunk is written atomically to ``DIR/chunks/``; running
-the same command again resumes after the last finished chunk. At the end: ``DIR/summary.json``
+devices (``jax.sharding``). Each finished chunk is written atomically (temporary file, fsync,
+rename) to ``DIR/chunks/`` with a SHA-256 of its arrays; running the same command again resumes
+after the last finished chunk, bit-identically however often the run was killed (a test SIGKILLs
+it at random moments). A chunk that is truncated, damaged or of the wrong length is reported and
+recomputed, never used; a damaged ``run.json`` is refused with a message. At the end: ``DIR/summary.json``
 (survival with Wilson 95 % intervals, quantiles, env-steps/s, the resolved configuration),
 ``DIR/samples.npz`` (sampled parameters and per-sample outcomes) and two figures.
 
@@ -37,7 +40,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import io
 import json
 import sys
 import time
@@ -49,11 +51,22 @@ import numpy as np
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import load_robot, provenance  # noqa: E402
+from _common import (  # noqa: E402
+    load_robot,
+    provenance,
+    read_npz_with_digest,
+    write_npz_with_digest,
+)
 
 from twipjax.control.controller import MODES, paper_controller, params_from_frozen  # noqa: E402
 from twipjax.control.frozen import FrozenController  # noqa: E402
-from twipjax.jsonio import atomic_write_json, atomic_write_text, read_json  # noqa: E402
+from twipjax.jsonio import (  # noqa: E402
+    atomic_write_json,
+    atomic_write_text,
+    read_json,
+    verify_checksum,
+    with_checksum,
+)
 from twipjax.optimize import monte_carlo as mc  # noqa: E402
 from twipjax.scenarios import stack  # noqa: E402
 
@@ -106,8 +119,8 @@ def resolve(args):
             raise ValueError(f"--set {item!r}: expected FIELD=VALUE")
         try:
             overrides[name.strip()] = json.loads(value)
-        except json.JSONDecodeError as e:
-            raise ValueError(f"--set {item!r}: value is not JSON ({e})") from None
+        except (json.JSONDecodeError, RecursionError) as e:
+            raise ValueError(f"--set {item[:60]!r}: value is not JSON ({str(e)[:80]})") from None
     dist = mc.distributions_from_dict(overrides)
     names = [c.strip() for c in args.controllers.split(",") if c.strip()]
     for n in names:
@@ -167,12 +180,19 @@ def config_hash(config):
 
 
 def save_chunk(path: Path, params, outcomes):
-    buf = io.BytesIO()
-    np.savez(buf, **{f"param_{k}": np.asarray(v) for k, v in params._asdict().items()},
-             **{f"out_{k}": np.asarray(v) for k, v in outcomes._asdict().items()})
-    tmp = path.with_suffix(".tmp")
-    tmp.write_bytes(buf.getvalue())
-    tmp.replace(path)
+    """Write one chunk atomically, with a SHA-256 of its arrays (checked when it is read back)."""
+    write_npz_with_digest(path, {**{f"param_{k}": np.asarray(v) for k, v in params._asdict().items()},
+                                 **{f"out_{k}": np.asarray(v) for k, v in outcomes._asdict().items()}})
+
+
+def load_chunk(path: Path, rows: int) -> dict:
+    """A finished chunk's arrays; ``ValueError`` if it is damaged or not ``rows`` samples long."""
+    arrays = read_npz_with_digest(path)
+    if "out_fell" not in arrays:
+        raise ValueError(f"{path}: not a Monte-Carlo chunk (no outcomes)")
+    if arrays["out_fell"].shape[0] != rows:
+        raise ValueError(f"{path}: holds {arrays['out_fell'].shape[0]} samples, expected {rows}")
+    return arrays
 
 
 def plot(dir_: Path, params, outcomes, names):
@@ -253,7 +273,11 @@ def main(argv=None):
                 f"on {len(devices)} device(s)). Chunk files are indexed by chunk number, so "
                 f"resume with the same --chunk-size and device count, or use another --out")
     if manifest.exists():
-        previous = read_json(manifest)
+        try:
+            previous = verify_checksum(read_json(manifest), str(manifest))
+        except ValueError as e:
+            raise SystemExit(f"{e}; cannot tell which run {out} holds: use another --out, or "
+                             "delete it to start over") from None
         if previous.get("config_hash") != digest:
             raise SystemExit(f"{out} holds a run with a different configuration "
                              f"({previous.get('config_hash')} != {digest}); use another --out")
@@ -265,8 +289,9 @@ def main(argv=None):
                              + mismatch)
     else:
         out.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(manifest, {"schema": SCHEMA + ".run", "version": 1,
-                                     "config_hash": digest, "config": config, "layout": layout})
+        atomic_write_json(manifest, with_checksum({"schema": SCHEMA + ".run", "version": 1,
+                                                   "config_hash": digest, "config": config,
+                                                   "layout": layout}))
     chunks_dir.mkdir(parents=True, exist_ok=True)
     steps = int(round(args.duration / float(np.asarray(ctrls.dt).reshape(-1)[0])))  # as run_sample
     run = jax.jit(lambda idx: mc.run_chunk(idx, args.seed, dist, robot, ctrls, config["plant"],
@@ -275,18 +300,24 @@ def main(argv=None):
     def valid(ci):  # samples of chunk ci with index < --samples
         return min(chunk, args.samples - ci * chunk)
 
-    done = sorted(i for i in (int(p.stem.split("_")[1]) for p in chunks_dir.glob("chunk_*.npz"))
-                  if i < n_chunks)
+    # Every chunk on disk is checked (SHA-256 of its arrays, its length) before it is counted: a
+    # damaged one is reported and computed again, never used.
+    done = []
     survived = np.zeros(len(names), dtype=np.int64)
     seen = 0
-    for i in done:
-        with np.load(chunks_dir / f"chunk_{i:06d}.npz") as z:
-            rows = z["out_fell"].shape[0]
-            if rows != chunk:  # a run.json from before the layout was recorded
-                raise SystemExit(f"{out}: chunk {i} holds {rows} samples" + mismatch)
-            survived += survivors({k[4:]: z[k] for k in z.files if k.startswith("out_")}, names,
-                                  valid(i))
-            seen += valid(i)
+    for path in sorted(chunks_dir.glob("chunk_*.npz")):
+        i = int(path.stem.split("_")[1])
+        if i >= n_chunks:
+            continue
+        try:
+            z = load_chunk(path, chunk)
+        except ValueError as e:
+            print(f"{e}; recomputing chunk {i}")
+            path.unlink()
+            continue
+        done.append(i)
+        survived += survivors({k[4:]: z[k] for k in z if k.startswith("out_")}, names, valid(i))
+        seen += valid(i)
     bar = tqdm(total=n_chunks, initial=len(done), desc="monte_carlo", unit="chunk")
     if seen:
         bar.set_postfix(live_postfix(names, survived, seen))
@@ -317,8 +348,10 @@ def main(argv=None):
 
     parts = []
     for i in range(n_chunks):
-        with np.load(chunks_dir / f"chunk_{i:06d}.npz") as z:
-            parts.append({k: z[k] for k in z.files})
+        try:
+            parts.append(load_chunk(chunks_dir / f"chunk_{i:06d}.npz", chunk))
+        except ValueError as e:  # damaged after it was checked above: refuse, never use it
+            raise SystemExit(f"{e}; run the command again to recompute it") from None
     data = {k: np.concatenate([p[k] for p in parts])[: args.samples] for k in parts[0]}
     outcomes = {k[4:]: v for k, v in data.items() if k.startswith("out_")}
     stats = mc.summarize(outcomes, names)
@@ -335,11 +368,7 @@ def main(argv=None):
         "config": config, "config_hash": digest, "provenance": provenance(),
     }
     atomic_write_json(out / "summary.json", summary)
-    buf = io.BytesIO()
-    np.savez(buf, controllers=np.array(names), **data)
-    tmp = out / "samples.npz.tmp"
-    tmp.write_bytes(buf.getvalue())
-    tmp.replace(out / "samples.npz")
+    write_npz_with_digest(out / "samples.npz", {"controllers": np.array(names), **data})
     if not args.no_figures:
         plot(out, data, data, names)
     for n in names:

@@ -5,7 +5,8 @@
 
 Trains on the smooth relaxation (limiter temperature annealed 0.1 -> 0.01, smooth friction) over
 batches of Monte-Carlo surfaces with optax Adam and global-norm clipping, checkpointing atomically
-every few steps (``--resume`` continues bit for bit). A NaN loss or gradient skips the update and
+every few steps with a SHA-256 (``--resume`` continues bit for bit, however often the run was
+killed; a damaged checkpoint is refused). A NaN loss or gradient skips the update and
 is logged. Then it freezes the tuned law into ``DIR/frozen_controller.json``, checks the pathwise
 gradient against finite differences of the exact law, measures the relaxation gap, evaluates the
 exact tuned controller against the paper's on held-out surfaces (a different seed) and on MJX,
@@ -33,7 +34,7 @@ from _common import f32, git_commit, load_robot, provenance  # noqa: E402
 
 from twipjax.control.controller import paper_controller  # noqa: E402
 from twipjax.control.frozen import FrozenController, config_from_params  # noqa: E402
-from twipjax.jsonio import atomic_write_json, read_json  # noqa: E402
+from twipjax.jsonio import atomic_write_json, read_json, verify_checksum, with_checksum  # noqa: E402
 from twipjax.optimize import monte_carlo as mc  # noqa: E402
 from twipjax.optimize import tuning as tu  # noqa: E402
 from twipjax.scenarios import stack  # noqa: E402
@@ -55,14 +56,18 @@ def parse(argv):
                     help="reverse mode through the difference estimators ω̇, θ̈, V̇ (on), or treat "
                          "them as measured constants (off, default: the full pathwise gradient "
                          "explodes on noisy sensors)")
-    ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--resume", action="store_true",
+                    help="continue from DIR/checkpoint.json (bit for bit; a damaged checkpoint, "
+                         "detected by its SHA-256, is refused)")
+    ap.add_argument("--checkpoint-every", type=int, default=5, metavar="K",
+                    help="write the checkpoint every K optimiser steps (default 5)")
     ap.add_argument("--quick", action="store_true", help="a tiny run for tests")
     ap.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     args.steps = args.steps or (6 if args.quick else 150)
     args.batch = args.batch or (4 if args.quick else 32)
-    if args.steps <= 0 or args.batch <= 0:
-        ap.error("--steps and --batch must be positive")
+    if args.steps <= 0 or args.batch <= 0 or args.checkpoint_every <= 0:
+        ap.error("--steps, --batch and --checkpoint-every must be positive")
     return args
 
 
@@ -110,7 +115,10 @@ def main(argv=None):
 
     u, opt_state, start, history = u0, optimizer.init(u0), 0, []
     if args.resume and ckpt_path.exists():
-        ck = read_json(ckpt_path)
+        try:
+            ck = verify_checksum(read_json(ckpt_path), str(ckpt_path))
+        except ValueError as e:  # truncated, edited or damaged: refuse, never resume from it
+            raise SystemExit(f"{e}. Delete it to start the run over (or restore a copy).") from None
         if ck.get("schema") != CHECKPOINT_SCHEMA or ck.get("config_hash") != digest:
             raise SystemExit(f"{ckpt_path}: not a checkpoint of this configuration")
         u = tu.unflatten(jnp.asarray(ck["params"], jnp.float32))
@@ -119,13 +127,16 @@ def main(argv=None):
                                                  for v, leaf in zip(ck["opt_state"], leaves)])
         start, history = ck["step"], ck["history"]
         print(f"resumed at step {start}")
+        if args.stop_after is not None and start >= args.stop_after:
+            print(f"stopped after step {start}; run again with --resume")
+            return
 
     def save_checkpoint(step):
-        atomic_write_json(ckpt_path, {
+        atomic_write_json(ckpt_path, with_checksum({
             "schema": CHECKPOINT_SCHEMA, "version": 1, "config_hash": digest, "step": step,
             "params": tu.flatten(u).tolist(),
             "opt_state": [np.asarray(x).ravel().tolist() for x in jax.tree.leaves(opt_state)],
-            "history": history})
+            "history": history}))
 
     env_per_step = args.batch * steps_sim
     t_train = time.time()
@@ -153,7 +164,7 @@ def main(argv=None):
                        "and were left out of the mean")
         bar.set_postfix(loss=f"{float(loss):.4g}", eta=f"{float(ctrl.eta_threshold):.3f}",
                         alpha=f"{float(ctrl.alpha):.3f}")
-        if (k + 1) % 5 == 0 or k + 1 == args.steps:
+        if (k + 1) % args.checkpoint_every == 0 or k + 1 == args.steps:
             save_checkpoint(k + 1)
         if args.stop_after is not None and k + 1 >= args.stop_after:
             save_checkpoint(k + 1)

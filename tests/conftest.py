@@ -1,7 +1,22 @@
 """Test configuration: float64 everywhere (as the reference tolerances assume) and a PRNG key."""
 
+import os
+
 import jax
 import pytest
+from hypothesis import HealthCheck, settings
+
+# Property-based tests (tests/test_hostile_inputs.py) take their example counts as multiples of
+# the profile's max_examples: "ci" (default) runs over 10 000 generated cases in total with a
+# fixed seed; "nightly" (TWIPJAX_PROFILE=nightly) runs 20x as many with a fresh seed each time.
+settings.register_profile("ci", max_examples=100, derandomize=True, deadline=None, database=None,
+                          suppress_health_check=[HealthCheck.too_slow])
+settings.register_profile("nightly", max_examples=2000, deadline=None,
+                          suppress_health_check=[HealthCheck.too_slow])
+PROFILE = os.environ.get("TWIPJAX_PROFILE", "ci")
+if PROFILE not in ("ci", "nightly"):
+    raise ValueError(f"TWIPJAX_PROFILE={PROFILE!r}: expected 'ci' or 'nightly'")
+settings.load_profile(PROFILE)
 
 jax.config.update("jax_enable_x64", True)
 

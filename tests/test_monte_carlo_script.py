@@ -168,9 +168,10 @@ def test_live_survival_equals_summary_after_resume(tmp_path, bar, capsys):
         run(out, "--chunk-size", "64")
     manifest = out / "run.json"
     doc = json.loads(manifest.read_text())
-    legacy = {k: v for k, v in doc.items() if k != "layout"}  # a run.json without the layout
+    # a run.json of an older twipjax (no layout, no checksum) cannot be trusted: refused
+    legacy = {k: v for k, v in doc.items() if k not in ("layout", "sha256")}
     manifest.write_text(json.dumps(legacy))
-    with pytest.raises(SystemExit, match=r"chunk 0 holds 32 samples.*chunk is 64 samples"):
+    with pytest.raises(SystemExit, match=r"run\.json: no checksum.*use another --out"):
         run(out, "--chunk-size", "64")
     manifest.write_text(json.dumps(doc))
 

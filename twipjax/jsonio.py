@@ -9,6 +9,7 @@ the only place in the package that touches the file system; it is host-side code
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -35,10 +36,50 @@ def finite_float(value: Any, name: str) -> float:
     """``float(value)``, or ``ValueError`` naming ``name`` if it is not a finite real number."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ValueError(f"field {name!r}: expected a number, got {type(value).__name__}")
-    value = float(value)
+    try:
+        value = float(value)
+    except OverflowError:  # an integer beyond the double range
+        raise ValueError(f"field {name!r}: must be finite, got an integer of "
+                         f"{len(str(abs(value)))} digits") from None
     if not math.isfinite(value):
         raise ValueError(f"field {name!r}: must be finite, got {value}")
     return value
+
+
+def number_in(value: Any, name: str, low: float, high: float, *, low_open: bool = False,
+              high_open: bool = False) -> float:
+    """:func:`finite_float` within the plausible range ``[low, high]`` (ends open where asked).
+
+    The message names the field and the range, so a user sees what the loader expects.
+    """
+    value = finite_float(value, name)
+    above = value > low if low_open else value >= low
+    below = value < high if high_open else value <= high
+    if not (above and below):
+        lo, hi = ("(" if low_open else "["), (")" if high_open else "]")
+        raise ValueError(f"field {name!r}: must lie in {lo}{low:g}, {high:g}{hi}, got {value:g}")
+    return value
+
+
+def checksum(doc: dict) -> str:
+    """SHA-256 of ``doc`` without its ``"sha256"`` field, serialised canonically (sorted keys)."""
+    body = {k: v for k, v in doc.items() if k != "sha256"}
+    text = json.dumps(body, sort_keys=True, default=_default, allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def with_checksum(doc: dict) -> dict:
+    """``doc`` with a ``"sha256"`` field that :func:`verify_checksum` checks on load."""
+    return {**doc, "sha256": checksum(doc)}
+
+
+def verify_checksum(doc: Any, where: str) -> dict:
+    """Return ``doc`` if its ``"sha256"`` matches its contents, else raise ``ValueError``."""
+    if not isinstance(doc, dict) or not isinstance(doc.get("sha256"), str):
+        raise ValueError(f"{where}: no checksum (not written by this twipjax, or damaged)")
+    if doc["sha256"] != checksum(doc):
+        raise ValueError(f"{where}: checksum mismatch: the file was modified or damaged")
+    return doc
 
 
 def _default(obj):
@@ -63,12 +104,17 @@ def dumps(doc: dict) -> str:
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> Path:
     """Write ``text`` to ``path`` atomically (temporary file in the same folder, then rename)."""
+    return atomic_write_bytes(path, text.encode())
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically (temporary file in the same folder, fsync, rename)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -85,9 +131,15 @@ def atomic_write_json(path: str | os.PathLike, doc: dict) -> Path:
 
 
 def read_json(path: str | os.PathLike) -> Any:
-    """Parse a JSON file; a syntax error becomes a ``ValueError`` that names the file."""
+    """Parse a JSON file; a syntax error becomes a ``ValueError`` that names the file.
+
+    Python's parser reads the non-standard ``NaN`` and ``Infinity`` as floats; the loaders then
+    refuse them naming the field (:func:`finite_float`)."""
     path = Path(path)
     try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
+        return json.loads(path.read_bytes().decode("utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"{path}: malformed JSON ({e})") from e
+    except RecursionError:
+        raise ValueError(f"{path}: malformed JSON (nested too deeply)") from None
+

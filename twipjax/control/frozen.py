@@ -63,8 +63,14 @@ from twipjax.control.defaults import (
     PLAIN_SWITCHING,
     WHEEL_RATE_SOURCES,
 )
-from twipjax.dynamics.params import RobotParams
-from twipjax.jsonio import atomic_write_json, check_document, finite_float, read_json
+from twipjax.dynamics.params import PLAUSIBLE_RANGES, RobotParams
+from twipjax.jsonio import (
+    atomic_write_json,
+    check_document,
+    finite_float,
+    number_in,
+    read_json,
+)
 
 SCHEMA = "twipjax.frozen_controller"
 VERSION = 3
@@ -87,8 +93,45 @@ V2_PROCESSING_FIELDS = PROCESSING_FIELDS[:4]
 LEGACY_WHEEL_RATE_SOURCE = "pitch_difference"
 """The law version 1 and 2 files were frozen with (they load with it, unchanged)."""
 PROVENANCE_FIELDS = ("twipjax_version", "git_commit", "source", "loss", "seed")
+NON_FINITE_INTERMEDIATE = "non-finite intermediate"
+"""Fault reason (C code 4): a finite but huge input overflowed an estimate or an integrator."""
+FAULT_CODES = {"non-numeric input": 1, "non-finite input": 1, "non-finite wheel rate": 1,
+               "pitch beyond the fall angle": 2, "encoder jump": 3, NON_FINITE_INTERMEDIATE: 4}
+"""The C header's ``out.fault`` code of each reason ``FrozenController.fault`` can hold."""
 DEFAULT_MAX_WHEEL_SPEED = 150.0
 """rad/s (19 m/s at r = 0.127 m): an encoder step beyond ``max_wheel_speed · dt`` is a fault."""
+
+
+FIELD_RANGES = {
+    # JSON field -> (low, high, low_open, high_open): the plausible range the loader accepts.
+    "control_period_s": (1e-5, 1.0, False, False),
+    "gains.K_P_theta": (-1e6, 0.0, False, True),
+    "gains.K_D_theta": (-1e6, 0.0, False, True),
+    "gains.K_P_v": (-1e6, 0.0, False, True),
+    "gains.K_I_v": (-1e6, 0.0, False, True),
+    "gains.K_P_yaw": (0.0, 1e6, False, False),
+    "gains.K_I_yaw": (0.0, 1e6, False, False),
+    "eta_threshold": (1e-6, 1e3, False, False),
+    "alpha": (1e-3, 1.0, False, False),
+    "torque_limit_nm": PLAUSIBLE_RANGES["torque_max"] + (False, False),
+    "signal_processing.filter_time_constant_s": (0.0, 10.0, False, False),
+    "signal_processing.mtt_slew_rate_nm_per_s": (0.0, 1e9, False, False),
+    "signal_processing.max_wheel_speed_rad_s": (1e-2, 1e5, False, False),
+    "signal_processing.fall_angle_deg": (0.0, 90.0, True, True),
+    "signal_processing.encoder_period_rad": (0.0, 1e15, False, False),
+    "switching.release_ratio": (0.0, 1.0, True, False),
+    "switching.indicator_time_constant_s": (0.0, 10.0, False, False),
+    "switching.blend_width": (0.0, 1e3, False, False),
+    "switching.friction_gain": (0.0, 1e3, False, False),
+    "switching.demand_gain": (0.0, 1e3, False, False),
+    "switching.friction_time_constant_s": (1e-4, 100.0, False, False),
+    **{f"robot.{k}": PLAUSIBLE_RANGES[k] + (False, False) for k in ROBOT_FIELDS},
+}
+"""Every numeric field's plausible range (SI units; the gains' signs follow §2.2). Outside it a
+value is a typing error, and the extremes of the double range (denormals, 1e308) would make the
+runtime's constants overflow or vanish: the loader refuses them with a ``ValueError``."""
+MAX_TEXT = 1000
+"""Longest provenance string accepted (characters)."""
 
 
 def _section(doc, name):
@@ -99,15 +142,49 @@ def _section(doc, name):
 
 
 def _number(section, key, where):
+    name = f"{where}.{key}" if where else key
     if key not in section:
-        raise ValueError(f"field '{where}.{key}': missing")
-    return finite_float(section[key], f"{where}.{key}")
+        raise ValueError(f"field {name!r}: missing")
+    low, high, low_open, high_open = FIELD_RANGES[name]
+    return number_in(section[key], name, low, high, low_open=low_open, high_open=high_open)
+
+
+def _choice(section, key, choices, where=""):
+    name = f"{where}.{key}" if where else key
+    value = section.get(key)
+    if not isinstance(value, str) or value not in choices:
+        raise ValueError(f"field {name!r}: expected one of {sorted(choices)}, got "
+                         f"{str(value)[:40]!r}")
+    return value
 
 
 def _no_unknown(section, allowed, where):
-    unknown = sorted(set(section) - set(allowed))
+    unknown = sorted(str(k) for k in set(section) - set(allowed))
     if unknown:
-        raise ValueError(f"field '{where}.{unknown[0]}': unknown field")
+        raise ValueError(f"field '{where + '.' if where else ''}{unknown[0][:40]}': unknown field")
+
+
+def _provenance(prov) -> dict:
+    if not isinstance(prov, dict):
+        raise ValueError("field 'provenance': expected an object")
+    _no_unknown(prov, PROVENANCE_FIELDS, "provenance")
+    out = {}
+    for k, v in prov.items():
+        name = f"provenance.{k}"
+        if v is None:
+            out[k] = None
+        elif k == "loss":
+            out[k] = finite_float(v, name)
+        elif k == "seed":
+            if isinstance(v, bool) or not isinstance(v, int) or abs(v) >= 2**63:
+                raise ValueError(f"field {name!r}: expected an integer below 2**63 or null")
+            out[k] = v
+        elif not isinstance(v, str) or len(v) > MAX_TEXT:
+            raise ValueError(f"field {name!r}: expected a string of at most {MAX_TEXT} "
+                             "characters or null")
+        else:
+            out[k] = v
+    return out
 
 
 @dataclass(frozen=True)
@@ -156,49 +233,36 @@ class FrozenConfig:
 
     @staticmethod
     def from_dict(doc: Any) -> FrozenConfig:
-        """Validate a document; every error names the offending field."""
-        if not isinstance(doc, dict) or doc.get("version") not in READABLE_VERSIONS:
-            check_document(doc, SCHEMA, VERSION)  # raises with the standard message
-        check_document(doc, SCHEMA, doc["version"])
-        v1 = doc["version"] == 1
+        """Validate a document of any readable version; only ``ValueError`` escapes, naming the
+        field. Every number must be finite and lie in :data:`FIELD_RANGES`."""
+        if not isinstance(doc, dict):
+            raise ValueError(f"{SCHEMA}: expected a JSON object, got {type(doc).__name__}")
+        version = doc.get("version")
+        if isinstance(version, bool) or not isinstance(version, int) \
+                or version not in READABLE_VERSIONS:
+            raise ValueError(f"field 'version': {SCHEMA} schema version {str(version)[:40]} is not "
+                             f"supported (this twipjax reads versions {READABLE_VERSIONS})")
+        check_document(doc, SCHEMA, version)
+        v1 = version == 1
         _no_unknown(doc, ("schema", "version", "mode", "control_period_s", "gains", "eta_threshold",
                           "alpha", "robot", "torque_limit_nm", "signal_processing", "provenance")
                     + (() if v1 else ("switching",)), "")
-        mode = doc.get("mode")
-        if mode not in MODES:
-            raise ValueError(f"field 'mode': expected one of {sorted(MODES)}, got {mode!r}")
+        mode = _choice(doc, "mode", MODES)
         dt = _number(doc, "control_period_s", "")
-        if dt <= 0:
-            raise ValueError(f"field 'control_period_s': must be > 0, got {dt}")
         g = _section(doc, "gains")
         _no_unknown(g, GAIN_NAMES + YAW_GAIN_NAMES, "gains")
         gains = tuple(_number(g, k, "gains") for k in GAIN_NAMES)
-        for k, v in zip(GAIN_NAMES, gains):
-            if v >= 0:
-                raise ValueError(f"field 'gains.{k}': must be negative (§2.2), got {v}")
         yaw = tuple(_number(g, k, "gains") for k in YAW_GAIN_NAMES)
-        for k, v in zip(YAW_GAIN_NAMES, yaw):
-            if v < 0:
-                raise ValueError(f"field 'gains.{k}': must be >= 0, got {v}")
         eta = _number(doc, "eta_threshold", "")
-        if eta <= 0:
-            raise ValueError(f"field 'eta_threshold': η* must be > 0, got {eta}")
         alpha = _number(doc, "alpha", "")
-        if not 0 < alpha <= 1:
-            raise ValueError(f"field 'alpha': need 0 < α <= 1, got {alpha}")
         rob = _section(doc, "robot")
         robot_fields = ROBOT_FIELDS[:-1] if v1 else ROBOT_FIELDS
         _no_unknown(rob, robot_fields, "robot")
         robot = {k: _number(rob, k, "robot") for k in robot_fields}
         robot.setdefault("g", V1_GRAVITY)
-        for k, v in robot.items():
-            if v <= 0:
-                raise ValueError(f"field 'robot.{k}': must be > 0, got {v}")
         limit = _number(doc, "torque_limit_nm", "")
-        if limit <= 0:
-            raise ValueError(f"field 'torque_limit_nm': must be > 0, got {limit}")
         sp = _section(doc, "signal_processing")
-        legacy = doc["version"] < 3
+        legacy = version < 3
         numeric = V2_PROCESSING_FIELDS + (() if legacy else ("encoder_period_rad",))
         _no_unknown(sp, V2_PROCESSING_FIELDS if legacy else PROCESSING_FIELDS, "signal_processing")
         proc = {k: _number(sp, k, "signal_processing") for k in numeric}
@@ -206,44 +270,28 @@ class FrozenConfig:
             proc["wheel_rate_source"] = LEGACY_WHEEL_RATE_SOURCE
             proc["encoder_period_rad"] = ENCODER_PERIOD
         else:
-            proc["wheel_rate_source"] = sp.get("wheel_rate_source")
-            if proc["wheel_rate_source"] not in WHEEL_RATE_SOURCES:
-                raise ValueError("field 'signal_processing.wheel_rate_source': expected one of "
-                                 f"{sorted(WHEEL_RATE_SOURCES)}, got {sp.get('wheel_rate_source')!r}")
-            if proc["encoder_period_rad"] < 0:
-                raise ValueError("field 'signal_processing.encoder_period_rad': must be >= 0")
-        for k in ("filter_time_constant_s", "mtt_slew_rate_nm_per_s"):
-            if proc[k] < 0:
-                raise ValueError(f"field 'signal_processing.{k}': must be >= 0, got {proc[k]}")
-        if proc["max_wheel_speed_rad_s"] <= 0:
-            raise ValueError("field 'signal_processing.max_wheel_speed_rad_s': must be > 0")
-        if not 0 < proc["fall_angle_deg"] < 90:
-            raise ValueError("field 'signal_processing.fall_angle_deg': need 0 < angle < 90")
+            proc["wheel_rate_source"] = _choice(sp, "wheel_rate_source", WHEEL_RATE_SOURCES,
+                                                "signal_processing")
+        period, max_step = proc["encoder_period_rad"], proc["max_wheel_speed_rad_s"] * dt
+        if period != 0 and period <= 2.0 * max_step:
+            raise ValueError("field 'signal_processing.encoder_period_rad': an encoder that wraps "
+                             f"every {period:g} rad cannot be unwrapped at up to "
+                             f"max_wheel_speed_rad_s × control_period_s = {max_step:g} rad a "
+                             "period (need period > 2 × that, or 0: never wraps)")
         switching = dict(PLAIN_SWITCHING)
         if not v1:
             sw = _section(doc, "switching")
             _no_unknown(sw, tuple(SWITCHING_FIELDS), "switching")
             for k, f in SWITCHING_FIELDS.items():
                 switching[f] = _number(sw, k, "switching")
-            if not 0 < switching["release_ratio"] <= 1:
-                raise ValueError("field 'switching.release_ratio': need 0 < ρ_off <= 1, got "
-                                 f"{switching['release_ratio']}")
-            for k in ("indicator_time_constant_s", "blend_width", "friction_gain", "demand_gain"):
-                if switching[SWITCHING_FIELDS[k]] < 0:
-                    raise ValueError(f"field 'switching.{k}': must be >= 0")
-            if switching["friction_time_constant"] <= 0:
-                raise ValueError("field 'switching.friction_time_constant_s': must be > 0")
-        prov = doc.get("provenance", {})
-        if not isinstance(prov, dict):
-            raise ValueError("field 'provenance': expected an object")
-        _no_unknown(prov, PROVENANCE_FIELDS, "provenance")
+        prov = _provenance(doc.get("provenance", {}))
         return FrozenConfig(
             mode=mode, dt=dt, gains=gains, yaw_gains=yaw, eta_threshold=eta, alpha=alpha,
             robot=robot, torque_limit=limit, filter_time_constant=proc["filter_time_constant_s"],
             mtt_slew_rate=proc["mtt_slew_rate_nm_per_s"],
             max_wheel_speed=proc["max_wheel_speed_rad_s"], fall_angle_deg=proc["fall_angle_deg"],
-            provenance=dict(prov), switching=switching,
-            wheel_rate_source=proc["wheel_rate_source"], encoder_period=proc["encoder_period_rad"],
+            provenance=prov, switching=switching,
+            wheel_rate_source=proc["wheel_rate_source"], encoder_period=period,
         )
 
 
@@ -298,9 +346,15 @@ def config_from_params(params, provenance: dict | None = None) -> FrozenConfig:
 
 
 def unwrap_increment(delta: float, period: float) -> float:
-    """The exact float port of :func:`twipjax.control.controller.unwrap_increment`."""
+    """The exact float port of :func:`twipjax.control.controller.unwrap_increment`.
+
+    A non-finite quotient is passed through as C's ``floor`` does (``floor(±inf) = ±inf``), so
+    the result is non-finite and the caller faults, instead of ``math.floor`` raising."""
     if period > 0:
-        return delta - period * math.floor(delta / period + 0.5)
+        q = delta / period + 0.5
+        if not math.isfinite(q):
+            return delta - period * q
+        return delta - period * math.floor(q)
     return delta
 
 
@@ -325,6 +379,12 @@ class FrozenController:
     """The exact (T = 0) controller, one ``step`` per control period (see the module docstring)."""
 
     def __init__(self, config: FrozenConfig):
+        if not isinstance(config, FrozenConfig):
+            raise ValueError(f"expected a FrozenConfig, got {type(config).__name__}")
+        try:  # a FrozenConfig built by hand gets the loader's checks too
+            config = FrozenConfig.from_dict(config.to_dict())
+        except (TypeError, AttributeError, KeyError) as e:
+            raise ValueError(f"malformed FrozenConfig: {e}") from None
         self.config = config
         c = config
         self._mode = MODES[c.mode]
@@ -362,9 +422,22 @@ class FrozenController:
 
     # -- runtime ------------------------------------------------------------------------------
     def reset(self, wheel_rate_left: float = 0.0, wheel_rate_right: float = 0.0):
-        """Forget all memory and clear a latched fault; the next ``step`` initialises the filters."""
+        """Forget all memory and clear a latched fault; the next ``step`` initialises the filters.
+
+        ``wheel_rate_left/right``: rad/s, the wheels' absolute rates at the first step (0 at rest);
+        a non-finite value is a ``ValueError`` (this is set-up, not the real-time path)."""
+        rates = []
+        for name, x in (("wheel_rate_left", wheel_rate_left), ("wheel_rate_right", wheel_rate_right)):
+            try:
+                x = float(x)
+            except (TypeError, ValueError, OverflowError):
+                raise ValueError(f"{name}: expected a real number, got {x!r}") from None
+            if not math.isfinite(x) or abs(x) > self.config.max_wheel_speed:
+                raise ValueError(f"{name}: must be finite and within ±max_wheel_speed_rad_s "
+                                 f"({self.config.max_wheel_speed:g}), got {x}")
+            rates.append(x)
         self._started = False
-        self._init_rates = (float(wheel_rate_left), float(wheel_rate_right))
+        self._init_rates = tuple(rates)
         self.fault = None
         self.last_info: dict = {}
 
@@ -423,10 +496,13 @@ class FrozenController:
 
         The wheel rate is ``ω = Δφ_rel / dt + pitch_rate`` (``wheel_rate_source`` "gyro", the
         default) or ``(Δφ_rel + Δpitch) / dt`` ("pitch_difference", files of versions 1–2).
-        Outputs: wheel torque commands (left, right), N·m, positive driving forward, within
-        ``±torque_limit_nm``. ``last_info`` holds the internal signals; a fault (non-finite
-        input, |ω| > ``max_wheel_speed_rad_s``, |pitch| > ``fall_angle_deg``) latches zero torque
-        until :meth:`reset`.
+        Outputs: wheel torque commands (left, right), N·m, positive driving forward, always finite
+        and within ``±torque_limit_nm``. ``last_info`` holds the internal signals; a fault
+        latches zero torque until :meth:`reset`, with its reason in ``fault`` (C code in
+        parentheses): a non-numeric or non-finite input or wheel rate (1), |pitch| >
+        ``fall_angle_deg`` (2), |ω| > ``max_wheel_speed_rad_s`` (3), or a non-finite
+        intermediate, such as an integrator or an estimate overflowing on finite but huge
+        inputs (4). ``step`` never raises.
         """
         inputs = (v_ref, yaw_rate_ref, wheel_angle_left, wheel_angle_right, pitch, pitch_rate,
                   yaw_rate, imu_ax, imu_az, torque_left, torque_right)
@@ -434,13 +510,20 @@ class FrozenController:
             return self._trip(self.fault)
         try:
             values = [float(x) for x in inputs]
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             return self._trip("non-numeric input")
         if not all(math.isfinite(x) for x in values):
             return self._trip("non-finite input")
         (v_ref, yaw_rate_ref, wl, wr, pitch, pitch_rate, yaw_rate, ax, az, tl, tr) = values
         if abs(pitch) > self._fall:
             return self._trip("pitch beyond the fall angle")
+        try:
+            return self._law(v_ref, yaw_rate_ref, wl, wr, pitch, pitch_rate, yaw_rate, ax, az, tl, tr)
+        except (ArithmeticError, ValueError):  # a safety net: the law is written not to raise
+            return self._trip(NON_FINITE_INTERMEDIATE)
+
+    def _law(self, v_ref, yaw_rate_ref, wl, wr, pitch, pitch_rate, yaw_rate, ax, az, tl, tr):
+        """The control law on finite inputs within the fall angle (``step`` checked them)."""
         if not self._started:
             self._start(wl, wr, pitch, pitch_rate)
         c, rob = self.config, self.config.robot
@@ -462,7 +545,7 @@ class FrozenController:
         pacc_raw = (pitch_rate - self._pitch_rate) / dt
         pacc = self._pitch_acc + beta * (pacc_raw - self._pitch_acc)
         s, co = math.sin(pitch), math.cos(pitch)
-        vdot_raw = ax * co + az * s - rob["l_imu"] * (pacc_raw * co - pitch_rate**2 * s)
+        vdot_raw = ax * co + az * s - rob["l_imu"] * (pacc_raw * co - (pitch_rate * pitch_rate) * s)
         cacc = self._chassis_acc + beta * (vdot_raw - self._chassis_acc)
         norm = r * rob["wheel_acc_max"]
         eta = (abs(cacc - r * wacc[0]) / norm, abs(cacc - r * wacc[1]) / norm)
@@ -478,7 +561,7 @@ class FrozenController:
         u_yaw = c.yaw_gains[0] * e_yaw + c.yaw_gains[1] * yaw_int
 
         force = ((tl + tr) - 2.0 * rob["J_wheel"] * ((wacc[0] + wacc[1]) / 2.0)) / r  # eq. (10)
-        pendulum = rob["m_body"] * rob["l"] * (pitch_rate**2 * s - pacc * co)
+        pendulum = rob["m_body"] * rob["l"] * ((pitch_rate * pitch_rate) * s - pacc * co)
         tau_max = (self._k + r) * force + self._k * pendulum  # eq. (12)
 
         sw = c.switching
@@ -486,7 +569,7 @@ class FrozenController:
             indicator = self._indicator + self._beta_ind * (max(eta) - self._indicator)
         else:
             indicator = max(eta)
-        normal = self._weight - rob["m_body"] * rob["l"] * (s * pacc + co * pitch_rate**2)
+        normal = self._weight - rob["m_body"] * rob["l"] * (s * pacc + co * (pitch_rate * pitch_rate))
         normal = max(normal, 0.1 * self._weight)
         mu = self._mu + self._beta_mu * (abs(force) / normal - self._mu)
         demand = abs(u_vel_cmd) / self._demand_norm
@@ -508,6 +591,10 @@ class FrozenController:
         tau_l = min(max(0.5 * (tau - u_yaw), -lim), lim)
         tau_r = min(max(0.5 * (tau + u_yaw), -lim), lim)
 
+        if not all(map(math.isfinite, (*rate, *wacc, pacc, cacc, *eta, vel_int, yaw_int, u_pitch,
+                                       u_vel_cmd, u_yaw, force, pendulum, tau_max, indicator, mu,
+                                       threshold, gate, tau))):
+            return self._trip(NON_FINITE_INTERMEDIATE)
         self._enc = list(enc)
         self._pitch = pitch
         self._rate = rate

@@ -69,7 +69,27 @@ class RobotParams(NamedTuple):
     g: Any = 9.81
 
 
-_POSITIVE = tuple(RobotParams._fields)
+PLAUSIBLE_RANGES = {
+    "m_body": (1e-3, 1e4),
+    "m_wheel": (1e-4, 1e3),
+    "l": (1e-4, 10.0),
+    "l_imu": (1e-4, 10.0),
+    "r": (1e-3, 5.0),
+    "wheel_acc_max": (1e-3, 1e6),
+    "I_pitch": (1e-8, 1e4),
+    "I_roll": (1e-8, 1e4),
+    "I_yaw": (1e-8, 1e4),
+    "J_wheel": (1e-9, 1e3),
+    "K_wheel": (1e-9, 1e3),
+    "track": (1e-3, 10.0),
+    "torque_max": (1e-4, 1e5),
+    "g": (0.1, 100.0),
+}
+"""Closed plausible range of every field (SI units), from a 1 g toy to a 10 t vehicle.
+
+Loaders refuse values outside it: they are typing errors (a mass in grams, a radius in mm), and
+the extremes of the double range (denormals, 1e308) would make the controller's constant
+``2 J_W / (α m r)`` or its products overflow or vanish."""
 
 
 def paper_robot(**overrides) -> RobotParams:
@@ -79,10 +99,12 @@ def paper_robot(**overrides) -> RobotParams:
 
 def finite_scalar(raw, label: str) -> float:
     """``float(raw)``, or ``ValueError`` starting with ``label`` if it is not a finite real scalar."""
+    if isinstance(raw, (bool, str, bytes)):
+        raise ValueError(f"{label}: expected a real scalar, got {type(raw).__name__}")
     try:
         value = float(raw)
-    except (TypeError, ValueError):
-        raise ValueError(f"{label}: expected a real scalar, got {raw!r}") from None
+    except (TypeError, ValueError, OverflowError):
+        raise ValueError(f"{label}: expected a finite real scalar, got {str(raw)[:40]}") from None
     if not math.isfinite(value):
         raise ValueError(f"{label}: must be finite, got {value}")
     return value
@@ -92,15 +114,20 @@ def validate_robot(params: RobotParams) -> RobotParams:
     """Check a concrete ``RobotParams`` before any jit; raise ``ValueError`` naming the field.
 
     Every field must be a finite, strictly positive real number (masses, lengths, inertias, limits
-    and g). Returns the parameters with every leaf converted to a Python float.
+    and g) within :data:`PLAUSIBLE_RANGES`. Returns the parameters with every leaf converted to a
+    Python float.
     """
     if not isinstance(params, RobotParams):
         raise ValueError(f"expected RobotParams, got {type(params).__name__}")
     values = {}
     for name in RobotParams._fields:
         value = finite_scalar(getattr(params, name), f"robot field {name!r}")
-        if name in _POSITIVE and value <= 0:
+        if value <= 0:
             raise ValueError(f"robot field {name!r}: must be > 0, got {value}")
+        low, high = PLAUSIBLE_RANGES[name]
+        if not low <= value <= high:
+            raise ValueError(f"robot field {name!r}: must lie in [{low:g}, {high:g}] (SI units), "
+                             f"got {value:g}")
         values[name] = value
     return RobotParams(**values)
 

@@ -104,31 +104,59 @@ _RANGES = ("ice_mu_s", "ice_mu_k_ratio", "patch_start", "patch_length", "v_start
            "t_step", "noise_scale", "bias_scale", "initial_pitch_deg", "encoder_cpr",
            "sensor_delay", "attitude_time_constant") + SENSOR_NOISES + SENSOR_BIASES
 _SCALARS = ("one_wheel_prob", "mass_rel", "inertia_rel", "l_rel")
+PLAUSIBLE_BOUNDS = {
+    # field -> the closed interval every value of it must lie in (units as in the table above)
+    "ice_mu_s": (0.0, 3.0), "ice_mu_k_ratio": (0.0, 1.0), "patch_start": (-1e3, 1e3),
+    "patch_length": (0.0, 1e4), "one_wheel_prob": (0.0, 1.0), "v_start": (0.0, 20.0),
+    "v_step": (-20.0, 20.0), "t_step": (0.0, 1e4), "mass_rel": (0.0, 0.99),
+    "inertia_rel": (0.0, 0.99), "l_rel": (0.0, 0.99), "noise_scale": (0.0, 1e3),
+    "bias_scale": (0.0, 1e3), "initial_pitch_deg": (-90.0, 90.0), "pitch_noise": (0.0, 1.0),
+    "gyro_noise": (0.0, 10.0), "accel_noise": (0.0, 100.0), "torque_noise": (0.0, 100.0),
+    "pitch_bias": (0.0, 1.0), "gyro_bias": (0.0, 10.0), "accel_bias": (0.0, 100.0),
+    "torque_bias": (0.0, 100.0), "encoder_cpr": (0.0, 2.0**31), "sensor_delay": (0.0, MAX_DELAY),
+    "attitude_time_constant": (0.0, 100.0),
+}
+"""The plausible interval of every distribution field; a value outside is refused by name."""
 
 
 def distributions_from_dict(overrides: dict, base: Distributions | None = None) -> Distributions:
     """Validated distributions: ``base`` (the defaults) with ``overrides`` applied.
 
-    Raises ``ValueError`` naming the field for an unknown field, a malformed range, a non-finite
-    value, μ < 0, μ_k > μ_s (a ratio above 1), a probability outside [0, 1], a relative spread
-    outside [0, 1), or a negative patch length.
+    Raises ``ValueError`` (and nothing else) naming the field for an unknown field, a malformed
+    range, a non-numeric or non-finite value, a value outside :data:`PLAUSIBLE_BOUNDS`, μ < 0,
+    μ_k > μ_s (a ratio above 1), a probability outside [0, 1], a relative spread outside [0, 1),
+    or a negative patch length.
     """
     base = Distributions() if base is None else base
-    unknown = sorted(set(overrides) - set(Distributions._fields))
+    if not isinstance(overrides, dict):
+        raise ValueError(f"distributions: expected an object of fields, got {type(overrides).__name__}")
+    unknown = sorted(str(k) for k in set(overrides) - set(Distributions._fields))
     if unknown:
-        raise ValueError(f"distribution field {unknown[0]!r}: unknown field "
+        raise ValueError(f"distribution field {unknown[0][:40]!r}: unknown field "
                          f"(known: {', '.join(Distributions._fields)})")
+
+    def number(name, raw):
+        if isinstance(raw, bool) or not isinstance(raw, (int, float)):
+            raise ValueError(f"distribution field {name!r}: expected a number, got "
+                             f"{type(raw).__name__}")
+        try:
+            value = float(raw)
+        except OverflowError:
+            raise ValueError(f"distribution field {name!r}: {str(raw)[:20]}... is beyond the "
+                             "double range") from None
+        if not math.isfinite(value):
+            raise ValueError(f"distribution field {name!r}: must be finite, got {value}")
+        return value
+
     values = base._asdict()
     for name, raw in overrides.items():
         if name in _RANGES:
-            if (not isinstance(raw, (list, tuple)) or len(raw) != 2
-                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in raw)):
-                raise ValueError(f"distribution field {name!r}: expected [low, high], got {raw!r}")
-            values[name] = (float(raw[0]), float(raw[1]))
+            if not isinstance(raw, (list, tuple)) or len(raw) != 2:
+                raise ValueError(f"distribution field {name!r}: expected [low, high], got "
+                                 f"{str(raw)[:40]}")
+            values[name] = (number(name, raw[0]), number(name, raw[1]))
         else:
-            if not isinstance(raw, (int, float)) or isinstance(raw, bool):
-                raise ValueError(f"distribution field {name!r}: expected a number, got {raw!r}")
-            values[name] = float(raw)
+            values[name] = number(name, raw)
     d = Distributions(**values)
     for name in _RANGES:
         lo, hi = getattr(d, name)
@@ -169,6 +197,12 @@ def distributions_from_dict(overrides: dict, base: Distributions | None = None) 
     if not (0 <= d.sensor_delay[0] and d.sensor_delay[1] <= MAX_DELAY):
         raise ValueError(f"distribution field 'sensor_delay': periods in [0, {MAX_DELAY}], got "
                          f"{d.sensor_delay}")
+    for name, (low, high) in PLAUSIBLE_BOUNDS.items():  # after the physics checks above
+        value = getattr(d, name)
+        for v in (value if isinstance(value, tuple) else (value,)):
+            if not low <= v <= high:
+                raise ValueError(f"distribution field {name!r}: every value must lie in "
+                                 f"[{low:g}, {high:g}], got {v:g}")
     return d
 
 
