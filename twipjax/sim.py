@@ -98,9 +98,10 @@ class Trajectory(NamedTuple):
     mu_k: Any  # (n, 2) kinetic coefficient under each wheel
     v_ref: Any  # (n,) m/s
     yaw_rate_ref: Any  # (n,) rad/s
-    fallen: Any  # (n,) bool
+    fallen: Any  # (n,) bool, stopped: fallen past the fall angle or diverged (from then on)
     info: ControllerInfo  # controller signals, each (n, ...)
     measurement: Measurement  # what the controller was given, each (n, ...)
+    diverged: Any = None  # (n,) bool, the state became non-finite in this period (and was held)
 
 
 def wheel_slip(kin, robot: RobotParams):
@@ -111,7 +112,7 @@ def wheel_slip(kin, robot: RobotParams):
 
 
 class Summary(NamedTuple):
-    """Per-run outcome reduced on the fly by :func:`simulate_summary` (bounded memory)."""
+    """Per-run outcome: :func:`summary_update` over the periods of a run (bounded memory)."""
 
     fell: Any  # () bool, |θ| exceeded the fall angle
     diverged: Any  # () bool, the state became non-finite (counted as a failure)
@@ -120,6 +121,69 @@ class Summary(NamedTuple):
     max_slip: Any  # () m/s, max over both wheels of |slip|, up to the fall
     tracking_rms: Any  # () m/s, RMS of V − V_ref over the periods before the fall
     final_x: Any  # () m
+
+
+class SummaryAcc(NamedTuple):
+    """Running state of the summary reduction (:func:`summary_init`, :func:`summary_update`)."""
+
+    max_pitch: Any  # () rad
+    max_slip: Any  # () m/s
+    sq_err: Any  # () m²/s², Σ (V − V_ref)² over the periods alive
+    alive: Any  # () periods alive; the period of the fall counts (its motion happened)
+    diverged: Any  # () bool
+    fall_time: Any  # () s
+    final_x: Any  # () m
+    stopped: Any  # () bool
+
+
+def summary_init() -> SummaryAcc:
+    zero, no = jnp.zeros(()), jnp.zeros((), bool)
+    return SummaryAcc(zero, zero, zero, zero, no, zero, zero, no)
+
+
+def summary_update(acc: SummaryAcc, row: Trajectory, was_stopped, diverged_now) -> SummaryAcc:
+    """Fold one period's row in. ``was_stopped``: () bool, the run had stopped before this period
+    (nothing is counted then); ``diverged_now``: () bool, the state became non-finite in it."""
+    alive = ~was_stopped
+    return SummaryAcc(
+        max_pitch=jnp.where(alive, jnp.maximum(acc.max_pitch, jnp.abs(row.pitch)), acc.max_pitch),
+        max_slip=jnp.where(alive, jnp.maximum(acc.max_slip, jnp.max(jnp.abs(row.slip))),
+                           acc.max_slip),
+        sq_err=acc.sq_err + jnp.where(alive, (row.v - row.v_ref) ** 2, 0.0),
+        alive=acc.alive + alive,
+        diverged=acc.diverged | diverged_now,
+        fall_time=jnp.where(row.fallen & alive, row.t, acc.fall_time),
+        final_x=row.x,
+        stopped=row.fallen,
+    )
+
+
+def summary_result(acc: SummaryAcc, duration) -> Summary:
+    """The :class:`Summary` of a run of ``duration`` seconds from its final accumulator."""
+    return Summary(
+        fell=acc.stopped & ~acc.diverged,
+        diverged=acc.diverged,
+        fall_time=jnp.where(acc.stopped, acc.fall_time, duration),
+        max_abs_pitch=acc.max_pitch,
+        max_slip=acc.max_slip,
+        tracking_rms=jnp.sqrt(acc.sq_err / jnp.maximum(acc.alive, 1.0)),
+        final_x=acc.final_x,
+    )
+
+
+def summarize(traj: Trajectory) -> Summary:
+    """The :class:`Summary` of a logged trajectory (the reduction of :func:`simulate_summary`)."""
+    n = jnp.shape(traj.t)[0]
+    rows = traj._replace(info=None, measurement=None)
+    was_stopped = jnp.concatenate([jnp.zeros(1, bool), jnp.asarray(traj.fallen[:-1], bool)])
+    diverged = jnp.zeros(n, bool) if traj.diverged is None else traj.diverged
+
+    def body(acc, inputs):
+        row, stopped_before, bad = inputs
+        return summary_update(acc, row, stopped_before, bad), None
+
+    acc, _ = jax.lax.scan(body, summary_init(), (rows, was_stopped, diverged))
+    return summary_result(acc, traj.t[-1])
 
 
 def _closed_loop(plant_name, initial_state, robot, surface, controller, sensors, key, smoothing,
@@ -173,6 +237,7 @@ def _closed_loop(plant_name, initial_state, robot, surface, controller, sensors,
             yaw_rate=kin.yaw_rate, wheel_rate=kin.wheel_rate, slip=wheel_slip(kin, robot),
             torque=kin.wheel_torque, normal_force=normal, mu_k=mu_k, v_ref=ref.v_ref,
             yaw_rate_ref=ref.yaw_rate_ref, fallen=stopped, info=info, measurement=delivered,
+            diverged=~finite,
         )
         return (new, ctrl, sensor_state, history, stopped), (row, ~finite)
 
@@ -269,29 +334,11 @@ def simulate_summary(
     unroll: int = 1,
 ) -> Summary:
     """The closed loop reduced to a :class:`Summary` (see :func:`simulate_reduce`)."""
-    zero = jnp.zeros(())
-    acc0 = (zero, zero, zero, zero, jnp.zeros((), bool), zero, zero, jnp.zeros((), bool))
 
     def reduce(acc, row, k, was_stopped, bad):
-        max_pitch, max_slip, sq_err, alive_steps, diverged, fall_time, _, _ = acc
-        alive = ~was_stopped  # this period's motion counts, including the fall itself
-        max_pitch = jnp.where(alive, jnp.maximum(max_pitch, jnp.abs(row.pitch)), max_pitch)
-        max_slip = jnp.where(alive, jnp.maximum(max_slip, jnp.max(jnp.abs(row.slip))), max_slip)
-        sq_err = sq_err + jnp.where(alive, (row.v - row.v_ref) ** 2, 0.0)
-        fall_time = jnp.where(row.fallen & ~was_stopped, row.t, fall_time)
-        return (max_pitch, max_slip, sq_err, alive_steps + alive, diverged | bad, fall_time, row.x,
-                row.fallen)
+        return summary_update(acc, row, was_stopped, bad)
 
     acc = simulate_reduce(plant_name, initial_state, reference, steps, robot, surface, controller,
-                          reduce, acc0, sensors, key, smoothing, substeps=substeps,
+                          reduce, summary_init(), sensors, key, smoothing, substeps=substeps,
                           fall_angle=fall_angle, unroll=unroll)
-    max_pitch, max_slip, sq_err, alive_steps, diverged, fall_time, last_x, stopped = acc
-    return Summary(
-        fell=stopped & ~diverged,
-        diverged=diverged,
-        fall_time=jnp.where(stopped, fall_time, steps * controller.dt),
-        max_abs_pitch=max_pitch,
-        max_slip=max_slip,
-        tracking_rms=jnp.sqrt(sq_err / jnp.maximum(alive_steps, 1.0)),
-        final_x=last_x,
-    )
+    return summary_result(acc, steps * controller.dt)

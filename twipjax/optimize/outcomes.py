@@ -1,6 +1,7 @@
 """Outcome metrics of a closed-loop run (the paper's §4 criteria), for one trajectory.
 
-All metrics stop counting at the fall (|θ| > 50°): a fallen robot's plant is frozen.
+They are the :class:`twipjax.sim.Summary` reduction (:func:`twipjax.sim.summarize`) in the units
+of the paper's tables: every metric stops counting at the fall (|θ| > 50°), whose period counts.
 """
 
 from __future__ import annotations
@@ -9,11 +10,11 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
-from twipjax.sim import Trajectory
+from twipjax.sim import Trajectory, summarize
 
 
 class Outcome(NamedTuple):
-    fell: Any  # () bool
+    fell: Any  # () bool, fell or diverged (the run stopped)
     fall_time_s: Any  # () s, NaN-free: the duration if it never fell
     max_abs_pitch_deg: Any  # () deg
     max_wheel_slip_mps: Any  # () m/s, max over both wheels of |wheel-centre velocity − r ω|
@@ -21,13 +22,11 @@ class Outcome(NamedTuple):
 
 
 def outcome(traj: Trajectory) -> Outcome:
-    fell = traj.fallen[-1]
-    first = jnp.argmax(traj.fallen)
-    alive = ~traj.fallen
+    s = summarize(traj)
     return Outcome(
-        fell=fell,
-        fall_time_s=jnp.where(fell, traj.t[first], traj.t[-1]),
-        max_abs_pitch_deg=jnp.degrees(jnp.max(jnp.abs(traj.pitch))),
-        max_wheel_slip_mps=jnp.max(jnp.where(alive[:, None], jnp.abs(traj.slip), 0.0)),
-        final_position_m=traj.x[-1],
+        fell=s.fell | s.diverged,
+        fall_time_s=s.fall_time,
+        max_abs_pitch_deg=jnp.degrees(s.max_abs_pitch),
+        max_wheel_slip_mps=s.max_slip,
+        final_position_m=s.final_x,
     )

@@ -28,8 +28,9 @@ Metrics of one run (:func:`simulate_switching_metrics`, a reduction with bounded
   ``max_i |s_i|`` exceeds ``slip_onset`` m/s) to the first period at or after it with
   ``gate >= 0.5``; ``detected`` is False (and the delay is the time left) if that never happens,
   ``slipped`` is False if the slip never exceeded the onset level.
-* ``fell``, ``diverged``, ``max_abs_pitch`` (rad) and ``tracking_rms`` (m/s) as in
-  :class:`twipjax.sim.Summary`. Nothing after a fall is counted.
+* ``fell``, ``diverged``, ``max_abs_pitch`` (rad) and ``tracking_rms`` (m/s): the
+  :class:`twipjax.sim.Summary` reduction itself (:func:`twipjax.sim.summary_update`). Nothing
+  after a fall is counted.
 """
 
 from __future__ import annotations
@@ -90,7 +91,6 @@ class _Acc(NamedTuple):
     gate_prev: Any
     switchings: Any
     variation: Any
-    alive: Any
     sq_osc: Any  # Σ bp² since the first engagement
     n_osc: Any
     sq_osc_last: Any  # ... up to the last engagement
@@ -98,10 +98,7 @@ class _Acc(NamedTuple):
     engaged_ever: Any
     onset_k: Any  # -1: no onset yet
     detect_k: Any  # -1: not detected yet
-    max_pitch: Any
-    sq_err: Any
-    diverged: Any
-    stopped: Any
+    summary: sim.SummaryAcc  # fell, diverged, max |θ|, tracking error (the shared reduction)
 
 
 def simulate_switching_metrics(plant_name, initial_state, reference, steps, robot, surface,
@@ -115,8 +112,8 @@ def simulate_switching_metrics(plant_name, initial_state, reference, steps, robo
     minus = jnp.full((), -1, jnp.int32)
     pitch0 = sim.get_plant(plant_name).kinematics(initial_state, initial_state, jnp.zeros(2),
                                                   jnp.ones(()), robot, dt).pitch
-    acc0 = _Acc(pitch0, zero, zero, zero, zero, zero, zero,
-                zero, zero, zero, zero, no, minus, minus, zero, zero, no, no)
+    acc0 = _Acc(pitch0, zero, zero, zero, zero, zero,
+                zero, zero, zero, zero, no, minus, minus, sim.summary_init())
 
     def reduce(acc: _Acc, row, k, was_stopped, bad):
         alive = ~was_stopped
@@ -138,30 +135,28 @@ def simulate_switching_metrics(plant_name, initial_state, reference, steps, robo
             hp_prev_in=row.pitch, hp=hp, bp=bp, gate_prev=gate,
             switchings=acc.switchings + flip,
             variation=acc.variation + live * jnp.abs(gate - acc.gate_prev),
-            alive=acc.alive + live,
             sq_osc=sq, n_osc=n,
             sq_osc_last=jnp.where(last, sq, acc.sq_osc_last),
             n_osc_last=jnp.where(last, n, acc.n_osc_last),
             engaged_ever=engaged_ever, onset_k=onset_k, detect_k=detect_k,
-            max_pitch=jnp.where(alive, jnp.maximum(acc.max_pitch, jnp.abs(row.pitch)),
-                                acc.max_pitch),
-            sq_err=acc.sq_err + live * (row.v - row.v_ref) ** 2,
-            diverged=acc.diverged | bad, stopped=row.fallen,
+            summary=sim.summary_update(acc.summary, row, was_stopped, bad),
         )
 
     kwargs = {} if sensors is None else {"sensors": sensors}
     acc = sim.simulate_reduce(plant_name, initial_state, reference, steps, robot, surface,
                               controller, reduce, acc0, key=key, **kwargs)
-    seconds = jnp.maximum(acc.alive, 1.0) * dt
+    summary = sim.summary_result(acc.summary, steps * dt)
+    alive = acc.summary.alive
+    seconds = jnp.maximum(alive, 1.0) * dt
     detected = acc.detect_k >= 0
     slipped = acc.onset_k >= 0
-    end = jnp.where(acc.stopped, acc.alive, steps)
+    end = jnp.where(acc.summary.stopped, alive, steps)
     delay = jnp.where(detected, acc.detect_k - acc.onset_k, end - acc.onset_k) * dt
     return SwitchingMetrics(
-        fell=acc.stopped & ~acc.diverged,
-        diverged=acc.diverged,
-        max_abs_pitch=acc.max_pitch,
-        tracking_rms=jnp.sqrt(acc.sq_err / jnp.maximum(acc.alive, 1.0)),
+        fell=summary.fell,
+        diverged=summary.diverged,
+        max_abs_pitch=summary.max_abs_pitch,
+        tracking_rms=summary.tracking_rms,
         switchings_per_s=acc.switchings / seconds,
         gate_variation_per_s=acc.variation / seconds,
         pitch_oscillation_rms=jnp.sqrt(acc.sq_osc_last / jnp.maximum(acc.n_osc_last, 1.0)),
