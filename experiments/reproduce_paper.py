@@ -33,6 +33,7 @@ from linear_analysis import plot_step_response  # noqa: E402
 
 from twipjax.control.controller import paper_controller  # noqa: E402
 from twipjax.dynamics.sensors import realistic_sensors, validate_sensors  # noqa: E402
+from twipjax.dynamics.surface import FLOOR  # noqa: E402
 from twipjax.jsonio import atomic_write_json  # noqa: E402
 from twipjax.optimize import reproduce  # noqa: E402
 from twipjax.optimize.monte_carlo import wilson_interval  # noqa: E402
@@ -97,7 +98,7 @@ def event_index(info, traj_x):
 
 
 def shade_events(ax, t, traj, i, info):
-    on_ice = np.asarray(traj.mu_k[i]).min(axis=1) < 0.3
+    on_ice = np.asarray(traj.mu_k[i]).min(axis=1) < FLOOR[1]  # a wheel on less than the floor's μ_k
     airborne = np.asarray(traj.normal_force[i]) <= 0
     for mask, color, label in ((on_ice, "tab:cyan", "on ice"), (airborne, "tab:orange", "airborne")):
         if mask.any():
@@ -234,7 +235,7 @@ def main(argv=None):
         "backend": args.backend,
         "plant": plant,
         "duration_s": DURATION,
-        "control_period_s": 1e-3,
+        "control_period_s": float(paper_controller("proposed", model=robot).dt),
         "fall_angle_deg": math.degrees(FALL_ANGLE),
         "sensors": "ideal",
         "realistic_sensors": {k: float(v) for k, v in realistic_sensors()._asdict().items()},

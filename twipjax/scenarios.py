@@ -19,6 +19,10 @@ robot's trajectory on the plain floor so that the events happen when the paper s
 
 ``ice_scale`` stretches the ice boundaries about X = 0 (the robustness tests use ±20 %) and
 ``ice`` replaces the ice's ``(mu_s, mu_k)``.
+
+:data:`PROFILES` is the one definition of the reference profiles (and the ice lane) of these
+scenarios, and :func:`one_patch_surface` the one template of a floor with one ice patch: the
+worst-case adversary and the Monte-Carlo study build their paper scenarios from them.
 """
 
 from __future__ import annotations
@@ -29,6 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from twipjax.control.controller import Reference
+from twipjax.control.defaults import CONTROL_PERIOD
 from twipjax.dynamics import full
 from twipjax.dynamics.params import RobotParams
 from twipjax.dynamics.surface import FLOOR, ICE, Patch, Surface, make_surface
@@ -36,6 +41,50 @@ from twipjax.dynamics.surface import FLOOR, ICE, Patch, Surface, make_surface
 SCENARIOS = ("acceleration", "deceleration", "step_down", "solo_wheel")
 DURATION = 8.0
 STEP_HEIGHT = 0.15
+
+
+class Profile(NamedTuple):
+    """A reference profile of §4: V_ref steps from ``v_before`` to ``v_after`` at ``t_step``."""
+
+    v_initial: float  # m/s, the robot's speed at t = 0 (rolling without slip)
+    v_before: float  # m/s, V_ref for t < t_step
+    v_after: float  # m/s, V_ref from t_step on
+    t_step: float  # s
+    ice_lane: str  # "both": the ice lies under both wheels; "left": under the left one (Y >= 0)
+
+
+PROFILES = {
+    "acceleration": Profile(0.0, 1.0, 2.0, 3.0, "both"),  # §4.1
+    "deceleration": Profile(1.0, 1.0, 0.0, 3.0, "both"),  # §4.2
+    "step_down": Profile(0.0, 1.0, 1.0, 3.0, "both"),  # §4.3: a constant 1 m/s
+    "solo_wheel": Profile(0.0, 1.0, 2.0, 3.0, "left"),  # §4.4
+}
+"""The paper's reference profiles, by scenario (``SCENARIOS``)."""
+
+
+def profile_reference(profile: Profile, t):
+    """The :class:`Reference` of ``profile`` at time ``t`` (s, any shape; traceable)."""
+    return Reference(jnp.where(t < profile.t_step, profile.v_before, profile.v_after),
+                     jnp.zeros_like(t))
+
+
+ACROSS = 1.0e6
+"""m: a patch's Y bound that no track reaches (the patch spans the whole width)."""
+_ONE_PATCH = make_surface([Patch(1.0, 2.0, *ICE)], floor=FLOOR)
+
+
+def one_patch_surface(x_start, length, mu_s, mu_k, y_min=-ACROSS, y_max=ACROSS) -> Surface:
+    """The paper's floor with one patch ``x_start <= X < x_start + length`` (m), ``y_min <= Y <
+    y_max``, of friction ``(mu_s, mu_k)``; every argument may be traced (no recompilation)."""
+    t = _ONE_PATCH
+    return t._replace(
+        patch_x_start=t.patch_x_start.at[0].set(x_start),
+        patch_x_end=t.patch_x_end.at[0].set(x_start + length),
+        patch_y_min=t.patch_y_min.at[0].set(y_min),
+        patch_y_max=t.patch_y_max.at[0].set(y_max),
+        patch_mu_s=t.patch_mu_s.at[0].set(mu_s),
+        patch_mu_k=t.patch_mu_k.at[0].set(mu_k),
+    )
 
 
 class ScenarioData(NamedTuple):
@@ -62,11 +111,12 @@ def _layout(name: str, ice_scale: float):
     if name == "step_down":
         return [], 1.2
     if name == "solo_wheel":
-        return [(1.0 * ice_scale, 4.0 * ice_scale, "left")], None
+        return [(1.0 * ice_scale, 4.0 * ice_scale, PROFILES[name].ice_lane)], None
     raise ValueError(f"unknown scenario {name!r}; expected one of {list(SCENARIOS)}")
 
 
-def paper_scenario(name: str, robot: RobotParams, *, dt: float = 1e-3, duration: float = DURATION,
+def paper_scenario(name: str, robot: RobotParams, *, dt: float = CONTROL_PERIOD,
+                   duration: float = DURATION,
                    ice_scale: float = 1.0, ice: tuple[float, float] = ICE, plant: str = "full",
                    ) -> tuple[ScenarioData, ScenarioInfo]:
     """Build one scenario for ``plant`` (``"full"`` or an MJX plant); ``ValueError`` if unknown."""
@@ -79,12 +129,9 @@ def paper_scenario(name: str, robot: RobotParams, *, dt: float = 1e-3, duration:
         surface = make_surface(patches, floor=FLOOR, step_x=step_x, step_height=STEP_HEIGHT)
     n = int(round(duration / dt))
     t = np.arange(n) * dt
-    if name in ("acceleration", "solo_wheel"):
-        v_ref, v0 = np.where(t < 3.0, 1.0, 2.0), 0.0
-    elif name == "deceleration":
-        v_ref, v0 = np.where(t < 3.0, 1.0, 0.0), 1.0
-    else:
-        v_ref, v0 = np.ones(n), 0.0
+    profile = PROFILES[name]
+    v_ref = np.where(t < profile.t_step, profile.v_before, profile.v_after)
+    v0 = profile.v_initial
     ground = STEP_HEIGHT if step_x is not None else 0.0
     if plant == "full":
         initial = full.rolling_state(robot, v=v0, ground=ground)
@@ -104,7 +151,7 @@ def paper_scenario(name: str, robot: RobotParams, *, dt: float = 1e-3, duration:
     return data, ScenarioInfo(name, tuple(sections), step_x)
 
 
-def reference_at(reference: Reference, dt: float = 1e-3):
+def reference_at(reference: Reference, dt: float = CONTROL_PERIOD):
     """``t -> Reference`` that looks up a per-period profile (each leaf (n,)) at period round(t/dt),
     held at its ends: the form :func:`twipjax.sim.simulate_reduce` takes."""
     n = jnp.shape(reference.v_ref)[0]

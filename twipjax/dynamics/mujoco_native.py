@@ -16,6 +16,7 @@ import math
 
 import numpy as np
 
+from twipjax.control.defaults import CONTROL_PERIOD, FALL_ANGLE_DEG
 from twipjax.dynamics.mjcf import mj_model
 from twipjax.dynamics.params import RobotParams
 from twipjax.dynamics.surface import Surface
@@ -24,7 +25,7 @@ from twipjax.dynamics.surface import Surface
 class NativeTwip:
     """A TWIP on a surface in native MuJoCo, advanced by :meth:`step`."""
 
-    def __init__(self, robot: RobotParams, surface: Surface, *, dt: float = 1e-3,
+    def __init__(self, robot: RobotParams, surface: Surface, *, dt: float = CONTROL_PERIOD,
                  friction_blend: float = 0.0, iterations: int = 4, ls_iterations: int = 8):
         import mujoco
 
@@ -88,13 +89,16 @@ class NativeTwip:
         return float(self.data.qvel[0] * math.cos(yaw) + self.data.qvel[1] * math.sin(yaw))
 
 
-def run_frozen(plant: NativeTwip, controller, v_ref, yaw_rate_ref=None, *, v0=0.0, fall_deg=50.0,
-               renderer_callback=None):
-    """Run a :class:`~twipjax.control.frozen.FrozenController` on the native plant at 1 kHz.
+def run_frozen(plant: NativeTwip, controller, v_ref, yaw_rate_ref=None, *, v0=0.0,
+               fall_deg=FALL_ANGLE_DEG, renderer_callback=None):
+    """Run a :class:`~twipjax.control.frozen.FrozenController` on the native plant, one plant step
+    per control period (the controller's ``dt`` must be the plant's).
 
     ``v_ref``: (n,) set-points per period. Returns a dict of (n,) arrays (t, x, v, pitch,
     torque_left/right, eta_max, limiter) and ``fall_time`` (None if it stayed upright).
     """
+    if not math.isclose(float(controller.config.dt), plant.dt, rel_tol=1e-12):
+        raise ValueError(f"controller period {controller.config.dt} s != plant step {plant.dt} s")
     n = len(v_ref)
     yaw_rate_ref = np.zeros(n) if yaw_rate_ref is None else yaw_rate_ref
     controller.reset(v0 / plant.robot.r, v0 / plant.robot.r)

@@ -14,9 +14,10 @@ the smooth model: the limiter at ``temperature``, the stick/slip friction at
 A candidate counts only when the *exact* simulation (every temperature 0) of the same surface
 falls (:func:`exact_summary`).
 
-Scenarios are the paper's reference profiles (§4): ``acceleration`` (from rest, V_ref 1 → 2 m/s
-at 3 s), ``deceleration`` (1 m/s, V_ref 1 → 0 at 3 s) and ``solo_wheel`` (the acceleration
-profile, the ice under the left wheel only; full model only).
+Scenarios are the paper's reference profiles (§4, :data:`twipjax.scenarios.PROFILES`):
+``acceleration`` (from rest, V_ref 1 → 2 m/s at 3 s), ``deceleration`` (1 m/s, V_ref 1 → 0 at
+3 s) and ``solo_wheel`` (the acceleration profile, the ice under the left wheel only; full model
+only). The patch is :func:`twipjax.scenarios.one_patch_surface`.
 """
 
 from __future__ import annotations
@@ -28,17 +29,13 @@ import jax
 import jax.numpy as jnp
 
 from twipjax import sim
-from twipjax.control.controller import ControllerParams, Reference
+from twipjax.control.controller import ControllerParams
 from twipjax.dynamics import full, longitudinal
 from twipjax.dynamics.friction import ContactSmoothing
 from twipjax.dynamics.params import RobotParams
-from twipjax.dynamics.surface import FLOOR, Patch, make_surface
+from twipjax.scenarios import ACROSS, PROFILES, one_patch_surface, profile_reference
 
-SCENARIOS = {  # (v_initial, v_ref before, v_ref after, t_step s, lane)
-    "acceleration": (0.0, 1.0, 2.0, 3.0, "both"),
-    "deceleration": (1.0, 1.0, 0.0, 3.0, "both"),
-    "solo_wheel": (0.0, 1.0, 2.0, 3.0, "left"),
-}
+SCENARIOS = ("acceleration", "deceleration", "solo_wheel")
 SOFTMAX_WIDTH_DEG = 1.0
 IGNORE_START_S = 1.0
 
@@ -96,24 +93,15 @@ def from_params(p: SurfaceParams, box: SurfaceBox):
     return jnp.log(u) - jnp.log1p(-u)
 
 
-_TEMPLATE = make_surface([Patch(1.0, 2.0, 0.2, 0.1)], floor=FLOOR)
-
-
 def surface_of(p: SurfaceParams, box: SurfaceBox, lane: str = "both"):
     """The :class:`~twipjax.dynamics.surface.Surface` of one patch (floor elsewhere)."""
-    t = _TEMPLATE
-    y_min = 0.0 if lane == "left" else -1.0e6
-    return t._replace(
-        patch_x_start=t.patch_x_start.at[0].set(p.patch_start),
-        patch_x_end=t.patch_x_end.at[0].set(p.patch_start + p.patch_length),
-        patch_y_min=t.patch_y_min.at[0].set(y_min),
-        patch_mu_s=t.patch_mu_s.at[0].set(p.mu_k / box.mu_k_ratio),
-        patch_mu_k=t.patch_mu_k.at[0].set(p.mu_k),
-    )
+    return one_patch_surface(p.patch_start, p.patch_length, p.mu_k / box.mu_k_ratio, p.mu_k,
+                             y_min=0.0 if lane == "left" else -ACROSS)
 
 
 def _setup(scenario, robot, plant):
-    v0, v_a, v_b, t_step, lane = SCENARIOS[check_scenario(scenario)]
+    profile = PROFILES[check_scenario(scenario)]
+    v0, lane = profile.v_initial, profile.ice_lane
     if plant == "longitudinal":
         if lane != "both":
             raise ValueError(f"scenario {scenario!r} needs the full plant (ice under one wheel)")
@@ -122,7 +110,7 @@ def _setup(scenario, robot, plant):
         init = full.rolling_state(robot, v=v0)
 
     def reference(t):
-        return Reference(jnp.where(t < t_step, v_a, v_b), jnp.zeros_like(t))
+        return profile_reference(profile, t)
 
     return init, reference, lane
 

@@ -64,7 +64,7 @@ from twipjax.control.controller import ControllerParams, Reference
 from twipjax.dynamics import full, longitudinal
 from twipjax.dynamics.params import RobotParams
 from twipjax.dynamics.sensors import MAX_DELAY, SensorConfig, realistic_sensors
-from twipjax.dynamics.surface import FLOOR, Patch, make_surface
+from twipjax.scenarios import ACROSS, PROFILES, one_patch_surface
 
 PLANTS = ("longitudinal", "full", "mjx")
 SCENARIOS = ("random", "acceleration", "deceleration", "solo_wheel")
@@ -258,14 +258,11 @@ def sample_params(key, dist: Distributions, scenario: str = "random") -> SampleP
     v1 = jnp.maximum(v0 + _uniform(k[7], dist.v_step), 0.0)
     t_step = _uniform(k[8], dist.t_step)
     v_init = v0
-    if scenario in ("acceleration", "solo_wheel"):  # the paper's profiles (§4.1, §4.4)
-        v_init, v0, v1, t_step = jnp.zeros(()), jnp.ones(()), jnp.full((), 2.0), jnp.full((), 3.0)
-    elif scenario == "deceleration":  # §4.2
-        v_init, v0, v1, t_step = jnp.ones(()), jnp.ones(()), jnp.zeros(()), jnp.full((), 3.0)
-    if scenario == "solo_wheel":
-        lane = jnp.ones((), jnp.int32)
-    elif scenario in ("acceleration", "deceleration"):
-        lane = jnp.zeros((), jnp.int32)
+    if scenario != "random":  # the paper's profile and ice lane (scenarios.PROFILES)
+        profile = PROFILES[scenario]
+        v_init, v0, v1, t_step = (jnp.full((), x, v0.dtype) for x in (
+            profile.v_initial, profile.v_before, profile.v_after, profile.t_step))
+        lane = jnp.full((), 1 if profile.ice_lane == "left" else 0, jnp.int32)
     return SampleParams(
         ice_mu_s=mu_s,
         ice_mu_k=mu_s * _uniform(k[1], dist.ice_mu_k_ratio),
@@ -316,22 +313,11 @@ def perturbed_robot(p: SampleParams, nominal: RobotParams) -> RobotParams:
     )
 
 
-_TEMPLATE = make_surface([Patch(1.0, 2.0, 0.2, 0.1)], floor=FLOOR)
-
-
 def sample_surface(p: SampleParams):
-    big = 1.0e6
-    y_min = jnp.where(p.lane == 1, 0.0, -big)
-    y_max = jnp.where(p.lane == 2, 0.0, big)
-    t = _TEMPLATE
-    return t._replace(
-        patch_x_start=t.patch_x_start.at[0].set(p.patch_start),
-        patch_x_end=t.patch_x_end.at[0].set(p.patch_start + p.patch_length),
-        patch_y_min=t.patch_y_min.at[0].set(y_min),
-        patch_y_max=t.patch_y_max.at[0].set(y_max),
-        patch_mu_s=t.patch_mu_s.at[0].set(p.ice_mu_s),
-        patch_mu_k=t.patch_mu_k.at[0].set(p.ice_mu_k),
-    )
+    """The example's floor with its ice patch (lane 0: both wheels, 1: left, 2: right)."""
+    return one_patch_surface(p.patch_start, p.patch_length, p.ice_mu_s, p.ice_mu_k,
+                             y_min=jnp.where(p.lane == 1, 0.0, -ACROSS),
+                             y_max=jnp.where(p.lane == 2, 0.0, ACROSS))
 
 
 def run_sample(index, seed: int, dist: Distributions, nominal: RobotParams, controllers,
