@@ -104,7 +104,7 @@ def test_free_spin_eta_rises_to_one():
         etas.append(float(cinfo.eta[0]))
         expect.append(abs(float(kin.chassis_acc) - P.r * P.wheel_acc_max) / (P.r * P.wheel_acc_max))
         s = new
-    np.testing.assert_allclose(etas, expect, rtol=1e-9)
+    np.testing.assert_allclose(etas, expect, rtol=1e-12)  # measured 1.0e-13
     # not exactly 1: the reaction torque tips the body back, which pushes the frictionless axle
     # forward (V̇ > 0), so η = 1 − V̇ / (r ω̇_max)
     assert all(0.8 < e < 1.0 for e in etas)  # from 0 at rest to ~0.88 in the first period
@@ -113,7 +113,7 @@ def test_free_spin_eta_rises_to_one():
 def test_alpha_to_zero_removes_the_limit():
     base = paper_controller("proposed")
     traj = run_modes([paper_controller("pid"), base._replace(alpha=1e-12), base])
-    np.testing.assert_allclose(traj.torque[1], traj.torque[0], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(traj.torque[1], traj.torque[0], rtol=0, atol=1e-12)  # measured 0
     assert float(jnp.max(jnp.abs(traj.torque[2] - traj.torque[0]))) > 1.0
 
 

@@ -13,8 +13,9 @@ from twipjax.control.frozen import FrozenConfig, FrozenController, config_from_p
 from twipjax.dynamics.params import paper_robot
 
 P = paper_robot()
-EQUIV_RTOL = 1e-9  # relative, float64
-EQUIV_ATOL = 1e-9  # N·m, for torques that cross zero
+# JAX vs the Python runtime on the paper grid: measured 2.8e-14 N·m (C vs Python: bit-equal)
+EQUIV_RTOL = 1e-12  # relative, float64
+EQUIV_ATOL = 3e-13  # N·m, for torques that cross zero
 
 
 def recorded_sequences(paper_grid_run):

@@ -97,8 +97,9 @@ def test_jacobian_at_upright_equals_analytic_state_space():
     a, b = linear.state_space(P)
     x0 = jnp.zeros(4)
     for fn in (f, f_slip_model):
-        np.testing.assert_allclose(jax.jacobian(fn, 0)(x0, 0.0), a, atol=1e-9)
-        np.testing.assert_allclose(jax.jacobian(fn, 1)(x0, 0.0), b, atol=1e-9)
+        # measured 1.1e-13 (A) and 1.1e-16 (B)
+        np.testing.assert_allclose(jax.jacobian(fn, 0)(x0, 0.0), a, atol=1e-12)
+        np.testing.assert_allclose(jax.jacobian(fn, 1)(x0, 0.0), b, atol=1e-12)
 
 
 def _rollout_loss(tau_bias, mu_k, temperature):

@@ -24,7 +24,7 @@ from twipjax.dynamics.sensors import Measurement, realistic_sensors
 from twipjax.scenarios import paper_scenario
 
 P = paper_robot()
-EQUIV = 1e-9  # N·m (relative and absolute); measured agreement is ~1e-14
+EQUIV = 2e-13  # N·m (relative and absolute); measured agreement 1.4e-14 (C vs Python: bit-equal)
 
 
 def run_c(config, inputs, rates, tmp_path, tag):
@@ -127,7 +127,7 @@ def test_a_wrap_never_faults_and_changes_nothing(period, cpr, tmp_path):
     a, fa = run_python(cfg, wrapped, rates)
     b, fb = run_python(cfg, unwrapped, rates)
     assert all(f is None for f in fa + fb)
-    np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(a, b, rtol=EQUIV, atol=EQUIV)  # measured bit-equal
     c, fc = run_c(cfg, wrapped, rates, tmp_path, "wrap")
     assert not fc.any()
     np.testing.assert_allclose(c, a, rtol=EQUIV, atol=EQUIV)

@@ -200,7 +200,8 @@ def test_eq_12_by_hand(key):
     np.testing.assert_allclose(got, expect, rtol=1e-12)
     # eq. (11) and eq. (12) are inverse to each other (our derivation check)
     tau = est.max_transmissible_torque(force, th, dth, ddth, alpha, P)
-    np.testing.assert_allclose(est.acceleration_ratio(force, tau, th, dth, ddth, P), alpha, rtol=1e-9)
+    np.testing.assert_allclose(est.acceleration_ratio(force, tau, th, dth, ddth, P), alpha,
+                               rtol=3e-13)  # measured 2.6e-14
     # eq. (10)
     assert float(est.driving_force(10.0, 20.0, P)) == pytest.approx((10.0 - 2 * P.J_wheel * 20.0) / P.r)
 
@@ -227,7 +228,7 @@ def test_accelerometer_tilt_is_atan2_of_the_specific_force():
     rng = np.random.default_rng(0)
     fx, fz = rng.normal(size=500), np.abs(rng.normal(size=500)) + 0.5
     np.testing.assert_allclose(jax.vmap(accelerometer_pitch)(jnp.stack([fx, fz], 1)),
-                               np.arctan2(-fx, fz), atol=1e-7)
+                               np.arctan2(-fx, fz), rtol=0, atol=4e-8)  # measured 3.7e-9
     assert float(accelerometer_pitch(jnp.zeros(2))) == 0.0  # free fall: bounded
 
 

@@ -132,9 +132,11 @@ int main(void) {
         for row in inputs:
             got.append(frozen.step(*row))
             gates.append(frozen.last_info["limiter"])
-        np.testing.assert_allclose(got, np.asarray(traj.torque[i]), rtol=1e-9, atol=1e-9,
+        # measured: torques 9.8e-15 N·m, gates 1.1e-15 (C vs Python below: bit-equal)
+        np.testing.assert_allclose(got, np.asarray(traj.torque[i]), rtol=1e-12, atol=1e-13,
                                    err_msg=name)
-        np.testing.assert_allclose(gates, np.asarray(traj.info.limiter[i]), atol=1e-9, err_msg=name)
+        np.testing.assert_allclose(gates, np.asarray(traj.info.limiter[i]), rtol=0, atol=1e-14,
+                                   err_msg=name)
         python[name] = frozen.config, inputs, np.asarray(got), np.asarray(gates)
     # after the Python checks: no compiler is a reported skip (with TWIPJAX_REQUIRE_CC=1, a failure)
     cc = c_harness.c_compiler()
@@ -148,7 +150,7 @@ int main(void) {
         text = "\n".join(" ".join(repr(float(v)) for v in row) for row in inputs)
         out = np.loadtxt(subprocess.run([str(d / "run")], input=text, capture_output=True,
                                         text=True, check=True).stdout.splitlines())
-        np.testing.assert_allclose(out[:, :2], got, rtol=1e-9, atol=1e-9, err_msg=name)
+        np.testing.assert_allclose(out[:, :2], got, rtol=1e-12, atol=1e-13, err_msg=name)
         np.testing.assert_allclose(out[:, 2], gates, atol=1e-12, err_msg=name)
 
 
