@@ -32,7 +32,7 @@ SHIPPED = sorted((ROOT / "experiments" / "frozen_variants").glob("*.json")) + so
 # largest measured difference (see each test); the relative part is for torques of several N·m
 TORQUE_ATOL = 1e-13  # N·m
 TORQUE_RTOL = 1e-12
-SHIPPED_ATOL = 2e-12  # N·m: the shipped files hold float32-rounded constants (measured 1.9e-13)
+SHIPPED_ATOL = 2e-12  # N·m: the shipped files hold float32-rounded constants (measured 2.2e-13)
 FILTERED = {
     "proposed, tau_f 10 ms": paper_controller("proposed", filter_time_constant=0.01),
     "mtte, tau_f 5 ms": paper_controller("mtte", filter_time_constant=0.005),
@@ -74,18 +74,28 @@ def closed_loop(ctrls, steps):
 
 
 @pytest.fixture(scope="module")
-def filtered_runs():
-    return closed_loop(list(FILTERED.values()), 4000)
+def runs():
+    """One compiled closed loop for every law of this module: the filtered laws, the unfiltered
+    paper law, then every shipped frozen file (``params_from_frozen``)."""
+    configs = [FrozenController.load(path).config for path in SHIPPED]
+    ctrls = [*FILTERED.values(), paper_controller("proposed")] + [params_from_frozen(c)
+                                                                   for c in configs]
+    return closed_loop(ctrls, 4000), configs
+
+
+@pytest.fixture(scope="module")
+def filtered_runs(runs):
+    return runs[0]
 
 
 def test_filter_changes_the_law(filtered_runs):
     """The low-pass really acts: the same run unfiltered gives other torques and a noisier η."""
-    unfiltered = closed_loop([paper_controller("proposed")], 4000)
     filtered = jax.tree.map(lambda x: x[0], filtered_runs)
+    unfiltered = jax.tree.map(lambda x: x[len(FILTERED)], filtered_runs)
     eta_f = np.asarray(filtered.info.eta)[:2500]  # on the ice, before the step
-    eta_u = np.asarray(unfiltered.info.eta[0])[:2500]
+    eta_u = np.asarray(unfiltered.info.eta)[:2500]
     assert np.std(np.diff(eta_f, axis=0)) < 0.2 * np.std(np.diff(eta_u, axis=0))
-    assert np.max(np.abs(np.asarray(filtered.torque) - np.asarray(unfiltered.torque[0]))) > 0.1
+    assert np.max(np.abs(np.asarray(filtered.torque) - np.asarray(unfiltered.torque))) > 0.1
 
 
 def test_filtered_law_jax_python_and_c_agree(filtered_runs, tmp_path):
@@ -157,19 +167,19 @@ def shipped_expectations(name, config):
         assert sw["friction_gain"] == 0 and sw["demand_gain"] == 0
 
 
-def test_every_shipped_frozen_file_loads_and_runs_as_in_jax():
+def test_every_shipped_frozen_file_loads_and_runs_as_in_jax(runs):
     """Each ``experiments/frozen_variants/*.json`` and ``frozen_tuned/*.json``: loads, is the law
-    its name says, and the Python runtime reproduces the JAX law of ``params_from_frozen`` on a
-    1.5 s closed loop with realistic sensors. Measured: <= 1.9e-13 N·m."""
+    its name says, and the Python runtime reproduces the JAX law of ``params_from_frozen`` on the
+    4 s closed loop on ice with realistic sensors. Measured: <= 2.2e-13 N·m."""
     assert len(SHIPPED) >= 6, SHIPPED
-    configs = [FrozenController.load(path).config for path in SHIPPED]
+    traj, configs = runs
     for path, config in zip(SHIPPED, configs):
         assert config.mode == "proposed", path.name
         shipped_expectations(path.stem, config)
-    traj = closed_loop([params_from_frozen(c) for c in configs], 1500)
     for i, (path, config) in enumerate(zip(SHIPPED, configs)):
-        inputs, jax_torques = as_inputs(traj, i)
-        assert len(inputs) == 1500, path.name  # upright
+        inputs, jax_torques = as_inputs(traj, len(FILTERED) + 1 + i)
+        # up to the fall, through the reference step at 3 s (adaptive.json falls at 3.53 s here)
+        assert len(inputs) > 3000, path.name
         torques, _ = run_python(config, inputs)
         np.testing.assert_allclose(torques, jax_torques, rtol=TORQUE_RTOL, atol=SHIPPED_ATOL,
                                    err_msg=path.name)
