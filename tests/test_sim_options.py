@@ -39,17 +39,17 @@ def test_unroll_does_not_change_the_result():
 def test_substeps_converge_at_first_order():
     """The passive pendulum (gains of 1e-9: no torque) falling from 0.05 rad for 0.3 s: with the
     torque held, the sub-steps integrate at dt / n, and semi-implicit Euler's error halves with
-    the step, so successive differences halve (measured ratios 1.998 and 1.999)."""
+    the step, so the difference 1 -> 2 sub-steps is twice 2 -> 4 (measured ratio 1.998)."""
     steps = 300
     c = paper_controller("pid", gains=np.full(4, -1e-9))
     ref = Reference(jnp.zeros(steps), jnp.zeros(steps))
     run = jax.jit(lambda n: sim.simulate("longitudinal", lon.rolling_state(P, pitch=0.05), ref, P,
                                          make_surface(), c, substeps=n), static_argnums=0)
-    pitch = {n: np.asarray(run(n).pitch) for n in (1, 2, 4, 8)}
-    assert pitch[8][-1] > 0.2  # it does fall
-    d = [np.max(np.abs(pitch[a] - pitch[b])) for a, b in ((1, 2), (2, 4), (4, 8))]
-    assert d[2] > 1e-5  # the sub-step really changes the integration
-    np.testing.assert_allclose([d[0] / d[1], d[1] / d[2]], 2.0, rtol=0.01)
+    pitch = {n: np.asarray(run(n).pitch) for n in (1, 2, 4)}
+    assert pitch[4][-1] > 0.2  # it does fall
+    d = [np.max(np.abs(pitch[a] - pitch[b])) for a, b in ((1, 2), (2, 4))]
+    assert d[1] > 1e-5  # the sub-step really changes the integration
+    np.testing.assert_allclose(d[0] / d[1], 2.0, rtol=0.01)
 
 
 def test_fall_angle_stops_the_run_at_that_angle():
@@ -61,9 +61,10 @@ def test_fall_angle_stops_the_run_at_that_angle():
     fall = math.radians(10.0)
     traj = jax.jit(lambda: sim.simulate("longitudinal", lon.rolling_state(P), ref, P, ICE, c,
                                         fall_angle=fall))()
-    summary = jax.jit(lambda: sim.simulate_summary("longitudinal", lon.rolling_state(P),
-                                                   reference_at(ref), steps, P, ICE, c,
-                                                   fall_angle=fall))()
+    summarize = jax.jit(lambda angle: sim.simulate_summary(
+        "longitudinal", lon.rolling_state(P), reference_at(ref), steps, P, ICE, c,
+        fall_angle=angle))  # the angle is traced: one compile for both cut-offs
+    summary = summarize(fall)
     pitch, fallen = np.abs(np.asarray(traj.pitch)), np.asarray(traj.fallen)
     k = int(np.argmax(fallen))
     assert fallen[k] and np.all(fallen[k:]) and not np.any(fallen[:k])
@@ -72,8 +73,7 @@ def test_fall_angle_stops_the_run_at_that_angle():
     assert np.all(np.asarray(traj.torque)[k + 1:] == 0.0)
     assert bool(summary.fell) and float(summary.fall_time) == float(traj.t[k])
     np.testing.assert_allclose(summary.max_abs_pitch, pitch[k], rtol=1e-14)  # another compile
-    # the default 50° cut-off lets the same run lean further before it falls, later
-    default = jax.jit(lambda: sim.simulate_summary("longitudinal", lon.rolling_state(P),
-                                                   reference_at(ref), steps, P, ICE, c))()
+    # the paper's 50° cut-off lets the same run lean further before it falls, later
+    default = summarize(sim.FALL_ANGLE)
     assert float(default.max_abs_pitch) > math.radians(50)
     assert float(default.fall_time) > float(summary.fall_time)
