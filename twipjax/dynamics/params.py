@@ -24,7 +24,10 @@ field              symbol    meaning
 The paper gives only m_B, m_W, l, l_IMU, r and ω̇_max (Table 2). The other values are physically
 reasoned defaults for a 22 kg, 0.127 m-wheel research TWIP:
 
-* ``I_pitch = 0.35``: the pendulum as a uniform 0.45 m x 0.20 m box, m(h² + w²)/12 = 0.36.
+* ``I_pitch = 0.35``: the pendulum as a uniform 0.45 m x 0.20 m box, m(h² + w²)/12 = 0.3557,
+  taken as 0.35 (1.6 % lower). Every committed result was computed with 0.35; 0.3557 (with
+  K_wheel 0.01316) moves them: PID on the paper's acceleration ice falls at 3.73 s, not 3.68 s,
+  with a peak slip of 19.4, not 12.9 m/s; the fastest closed-loop pole goes from −34.81 to −34.16.
 * ``I_roll = 0.53``, ``I_yaw = 0.29``: the same box, 0.40 m wide.
 * ``J_wheel = 0.025``: a 2.2 kg hub-motor wheel (tyre, rim and rotor) with a radius of gyration
   of 0.107 m, m k² = 0.025.
@@ -32,7 +35,8 @@ reasoned defaults for a 22 kg, 0.127 m-wheel research TWIP:
   wheel acceleration that both motors at their limit produce from upright rest on a gripping floor
   (the no-slip eq. 1): ``2 τ_max c₃ / (c₁ r) = 184`` rad/s² against the paper's 183.3.
 * ``K_wheel = 0.0135``: the diametral inertia of the same wheel: J_W/2 (a thin disc) plus its
-  0.06 m width, m_W w²/12; it satisfies the triangle inequality 2 K_W >= J_W of a real body.
+  0.06 m width, m_W w²/12 = 0.01316, taken as 0.0135; either satisfies the triangle inequality
+  2 K_W >= J_W of a real body.
 * ``track = 0.44`` m.
 
 Sign conventions: pitch θ is positive for a forward lean; wheel angles and torques are positive
