@@ -21,7 +21,7 @@ P = paper_robot()
 FLOOR_PITCH_TOL = 5e-4  # rad: analytic vs MJX, 1 s of small motions on the floor
 FLOOR_SPEED_TOL = 1e-3  # m/s
 SLIP_ONSET_WINDOW = 0.03  # s
-NATIVE_TOL = 1e-6  # MJX vs MuJoCo C, same model and inputs, 200 steps (float64)
+NATIVE_TOL = 2e-8  # m/rad, MJX vs MuJoCo C, same model and inputs, 200 steps (float64): measured 1.7e-9
 
 
 def test_mjcf_is_generated_from_parameters():
@@ -175,4 +175,4 @@ def test_mjx_gradient_through_a_rollout_matches_finite_differences():
     h = 1e-4
     fd = (f(1.0 + h) - f(1.0 - h)) / (2 * h)
     assert math.isfinite(float(g)) and abs(float(g)) > 1e-6
-    assert float(g) == pytest.approx(float(fd), rel=1e-6), (float(g), float(fd))  # measured 3e-9
+    assert float(g) == pytest.approx(float(fd), rel=3e-8), (float(g), float(fd))  # measured 2.7e-9
