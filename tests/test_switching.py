@@ -238,7 +238,7 @@ def test_metrics_of_the_limiter_extremes():
 
 
 @pytest.mark.slow
-def test_chattering_study_quick_run_and_resume(tmp_path):
+def test_chattering_study_quick_run_and_resume(tmp_path, capsys):
     import json
     import sys
     from pathlib import Path
@@ -257,5 +257,12 @@ def test_chattering_study_quick_run_and_resume(tmp_path):
     assert 0 < frozen.config.switching["release_ratio"] < 1  # tuned, and still a hysteresis
     for name in ("traces.png", "metrics.png", "table.md"):
         assert (tmp_path / name).stat().st_size > 0
-    again = subprocess.run(cmd, check=True, capture_output=True, text=True)
-    assert "hysteresis: already tuned (resume)" in again.stdout
+    # The resume, in-process (a second run of the script would only re-evaluate): the same
+    # arguments find the tuned variant and rebuild it from its frozen file.
+    sys.path.insert(0, str(root / "experiments"))
+    import _switch_study as st
+
+    args = st.parse(cmd[2:], "", ("hysteresis",))
+    tuned = st.run_variants(tmp_path, args.names, P, args, "chattering.py")
+    assert "hysteresis: already tuned (resume)" in capsys.readouterr().out
+    assert st.describe(tuned["hysteresis"]) == doc["tuned"]["hysteresis"]
