@@ -80,7 +80,9 @@ def test_ice_outcomes_and_info(ice_runs):
     on = np.asarray(info.limiter) > 0.5
     bound = np.abs(np.asarray(info.tau_max)) + c.mtt_slew_rate * c.dt
     cmd, u_vel = np.asarray(info.u_vel_command), np.asarray(info.u_vel)
-    np.testing.assert_array_equal(u_vel[~on], cmd[~on])
+    # (u_vel is logged as τ − u_pitch: equal to the command up to the rounding of that difference,
+    # measured 1.8e-15 N·m)
+    np.testing.assert_allclose(u_vel[~on], cmd[~on], rtol=0, atol=1e-13)
     np.testing.assert_allclose(u_vel[on], np.clip(cmd[on], -bound[on], bound[on]), rtol=0, atol=1e-12)
     clipped = on & (np.abs(cmd) > bound)
     assert clipped.sum() > 10  # the limit did act on the ice
