@@ -158,7 +158,9 @@ def bench_closed_loop(plant, batches, steps, repeats, unroll=1):
     return rows
 
 
-def bench_gradient(batch, steps, repeats, remat=False):
+def bench_gradient(batch, steps, repeats, remat=False, plant="longitudinal"):
+    """Forward and ``value_and_grad`` of the smooth tuning loss (T = 0.05, friction 0.01) on
+    ``plant``; the full plant also differentiates the yaw gains (``tuning.FULL_FIELDS``)."""
     robot = paper_robot()
     ft = jnp.result_type(float)
     base = jax.tree.map(lambda x: jnp.asarray(x) if np.asarray(x).dtype.kind in "iub"
@@ -167,17 +169,21 @@ def bench_gradient(batch, steps, repeats, remat=False):
     dist = mc.Distributions()
     idx = jnp.arange(batch)
 
+    fields = tu.FULL_FIELDS if plant == "full" else tu.PAPER_FIELDS
+
     def loss(u):
-        return tu.batch_loss(u, idx, base, 0, dist, robot, steps, steps, 0.05, 0.01, remat=remat)
+        return tu.batch_loss(u, idx, base, 0, dist, robot, steps, steps, 0.05, 0.01, remat=remat,
+                             fields=fields, plant=plant)
 
     fwd = jax.jit(loss)
     grad = jax.jit(jax.value_and_grad(loss))
     f_first, f_best = timed(fwd, u, repeats=repeats)
     g_first, g_best = timed(grad, u, repeats=repeats)
     env = batch * steps
-    print(f"gradient (batch {batch}, remat {remat}): forward {env / f_best:.3e}, value_and_grad "
+    print(f"gradient ({plant}, batch {batch}, remat {remat}): forward {env / f_best:.3e}, value_and_grad "
           f"{env / g_best:.3e} env-steps/s (ratio {g_best / f_best:.2f})", flush=True)
-    return {"batch": batch, "steps": steps, "remat": remat, "forward_env_steps_per_s": env / f_best,
+    return {"plant": plant, "batch": batch, "steps": steps, "remat": remat,
+            "forward_env_steps_per_s": env / f_best,
             "grad_env_steps_per_s": env / g_best, "forward_compile_s": f_first,
             "grad_compile_s": g_first, "grad_over_forward_time": g_best / f_best}
 
@@ -352,6 +358,10 @@ def main(argv=None):
     ap.add_argument("--skip-tuning", action="store_true")
     ap.add_argument("--skip-full", action="store_true", help="skip the full-model closed loop")
     ap.add_argument("--only-gradient", action="store_true", help="only the gradient-cost part")
+    ap.add_argument("--skip-gradient", action="store_true", help="skip the gradient-cost part")
+    ap.add_argument("--lon-batches", default=None, help="comma-separated longitudinal batches")
+    ap.add_argument("--full-batches", default=None, help="comma-separated full-model batches")
+    ap.add_argument("--grad-batches", default=None, help="comma-separated gradient batches")
     ap.add_argument("--host-devices", type=int, default=None,
                     help="CPU: split the host into N XLA devices and shard batches over them")
     args = ap.parse_args(argv)
@@ -367,6 +377,10 @@ def main(argv=None):
         lon_batches, full_batches, mjx_batches = [1, 64, 1024, 8192, 65536], [1, 64, 1024], [1, 64]
     if args.max_batch:
         lon_batches = [b for b in lon_batches if b <= args.max_batch]
+    if args.lon_batches:
+        lon_batches = [int(b) for b in args.lon_batches.split(",")]
+    if args.full_batches:
+        full_batches = [int(b) for b in args.full_batches.split(",")]
     mjx_steps = 100 if args.quick else 200
     results = {"schema": "twipjax.benchmark", "version": 1, "machine": machine(),
                "dtype": "float64" if args.x64 else "float32", "quick": args.quick,
@@ -386,10 +400,15 @@ def main(argv=None):
         except Exception as e:  # MJX missing on this machine
             results["mjx"] = {"skipped": f"{type(e).__name__}: {e}"}
     grad_batches = [8] if args.quick else ([32, 1024, 16384] if gpu else [32, 256])
+    if args.grad_batches:
+        grad_batches = [int(b) for b in args.grad_batches.split(",")]
     remats = (False,) if args.quick else (False, True)
-    results["gradient_batches"] = [bench_gradient(b, steps, args.repeats, remat)
-                                   for remat in remats for b in grad_batches]
-    results["gradient"] = results["gradient_batches"][0]
+    results["gradient_batches"] = [] if args.skip_gradient else [
+        bench_gradient(b, steps, args.repeats, remat) for remat in remats for b in grad_batches]
+    results["gradient"] = results["gradient_batches"][0] if results["gradient_batches"] else None
+    if not (args.skip_full or args.skip_gradient):
+        results["gradient_full"] = [bench_gradient(b, steps, args.repeats, False, "full")
+                                    for b in grad_batches]
     if not args.skip_tuning:
         results["tuning_to_fixed_loss"] = bench_tuning(args.quick, args.tune_target)
     results["native_mujoco"] = bench_native(2000 if args.quick else 20000)
@@ -411,8 +430,12 @@ def main(argv=None):
     results["ratios"] = {
         "analytic_longitudinal_over_mjx": (lon / mj) if mj else None,
         "analytic_full_over_mjx": (fl / mj) if mj and fl else None,
+        "analytic_longitudinal_over_full": (lon / fl) if fl else None,
+        "full_grad_over_forward_time": [g["grad_over_forward_time"]
+                                        for g in results.get("gradient_full", [])] or None,
         "analytic_longitudinal_over_native_mujoco": (lon / native) if native else None,
-        "grad_over_forward_time_per_env_step": results["gradient"]["grad_over_forward_time"],
+        "grad_over_forward_time_per_env_step": (results["gradient"] or {}).get(
+            "grad_over_forward_time"),
         "python_over_c_latency": (lat["python_us_per_step"] * 1e3 / lat["c_ns_per_step"])
         if lat["c_ns_per_step"] else None,
     }

@@ -25,6 +25,8 @@ def test_quick_benchmark_writes_its_schema(tmp_path):
                     "flops_per_env_step"} <= set(row)
             assert row["env_steps_per_s"] > 0
     assert doc["gradient"]["grad_env_steps_per_s"] > 0
+    assert [g["plant"] for g in doc["gradient_full"]] == ["full"]  # through the full model
+    assert doc["ratios"]["full_grad_over_forward_time"][0] > 0
     assert doc["frozen_latency"]["python_us_per_step"] > 0
     assert doc["dtype"] == "float32" and "scenario" in doc
     assert set(doc["ratios"]) >= {"analytic_longitudinal_over_native_mujoco",

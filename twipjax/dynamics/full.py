@@ -18,17 +18,35 @@ Heading frame: ``e_f = (cosψ, sinψ, 0)`` forward, ``e_l = (−sinψ, cosψ, 0)
 left wheel sits at ``+track/2 e_l``. The motor of wheel ``i`` applies ``+τ_i`` to the wheel and
 ``−τ_i`` to the pendulum (pitch); there is no roll degree of freedom (a rigid axle).
 
-Dynamics
---------
-The mass matrix and the Coriolis/gravity terms come from the Lagrangian ``T − V`` by automatic
-differentiation (``M = ∂²T/∂qd²``, ``c = (∂/∂q ∂T/∂qd) qd − ∂T/∂q + ∂V/∂q``), so they are correct by
-construction; a test checks them against the longitudinal model and eq. (1).
+Dynamics (closed form)
+----------------------
+Write the velocities in the heading frame, ``ν = (u_f, u_l, ż, ψ̇, θ̇, φ̇_L, φ̇_R)`` with
+``u_f = e_f·(Ẋ, Ẏ)``, ``u_l = e_l·(Ẋ, Ẏ)`` (``qd = R(ψ) ν``, ``R`` the yaw rotation on the first two
+entries), and ``a = R(ψ)ᵀ qdd`` the heading-frame components of the accelerations. With
+``m_t = m_B + 2 m_W``, ``b = m_B l``, ``I_p = I_2 + m_B l²``, ``h = track/2``,
+``D = m_B l² + I_1 − I_3`` and ``I_ψ(θ) = D sin²θ + I_3 + 2 m_W h² + 2 K_W``, the kinetic energy is
+``T = ½ νᵀ M_h(θ) ν`` and the Lagrange equations are ``M_h(θ) a + c_h(θ, θ̇, ψ̇) = Q_h``::
+
+    m_t a_f + b cosθ θ̈                 − b sinθ (θ̇² + ψ̇²)      = Q_f
+    m_t a_l + b sinθ ψ̈                 + 2 b cosθ θ̇ ψ̇          = Q_l
+    m_t z̈  − b sinθ θ̈                  − b cosθ θ̇² + m_t g     = Q_z
+    b sinθ a_l + I_ψ ψ̈                 + 2 D sinθ cosθ θ̇ ψ̇     = Q_ψ
+    b cosθ a_f − b sinθ z̈ + I_p θ̈       − D sinθ cosθ ψ̇² − b g sinθ = Q_θ = −(τ_L + τ_R)
+    J_W φ̈_i                                                   = Q_i = τ_i
+
+(the forward speed and the heading drop out: only θ, θ̇ and ψ̇ appear). ``M_h`` is block
+diagonal: ``{a_f, z̈, θ̈}`` (3 × 3), ``{a_l, ψ̈}`` (2 × 2) and the two wheels. Both blocks are solved
+by a Schur complement on the pendulum coordinate: ``S_θ = I_p − b²/m_t`` (a constant) and
+``S_ψ = I_ψ − b² sin²θ / m_t``. World-frame ``M = R M_h Rᵀ`` and ``c = R c_h``
+(:func:`mass_matrix`, :func:`bias_forces`) equal the autodiff ones of
+:mod:`twipjax.dynamics.full_reference` (tested).
 
 Contacts
 --------
 Each wheel touches the ground directly below its centre. Per step (semi-implicit Euler at the
-velocity level) four contact impulses are solved with projected Gauss–Seidel (``PGS_ITERATIONS``
-fixed sweeps, so the cost and the gradient graph are fixed):
+velocity level) four contact impulses ``λ = (Λ, λ_lat, λ_L, λ_R)`` (N·s) act along the rows of
+:func:`contact_jacobian` (axle vertical velocity, axle lateral slip, left and right longitudinal
+slip ``u_f ∓ h ψ̇ − r φ̇_i``):
 
 * one normal impulse on the axle, ``Λ >= 0``, shared equally by the two wheels (with no roll
   degree of freedom the split is indeterminate; the symmetric split is the rigid-axle choice).
@@ -39,10 +57,28 @@ fixed sweeps, so the cost and the gradient graph are fixed):
   ``mu_s``/``mu_k`` under its contact point and normal impulse ``Λ/2``
   (:func:`twipjax.dynamics.friction.friction_impulse`);
 * one lateral friction impulse on the axle, with the two wheels' mean coefficients and normal
-  impulse ``Λ``. With a rigid axle the two wheels' lateral slips are the same velocity, so a
-  per-wheel split would only add an indeterminate internal squeeze. Longitudinal and lateral
-  friction are bounded separately (a box rather than a disc cone); lateral forces are small in
-  every scenario of the paper.
+  impulse ``Λ``. Longitudinal and lateral friction are bounded separately (a box rather than a
+  disc cone); lateral forces are small in every scenario of the paper.
+
+The impulses are the fixed point of the four coupled laws (what projected Gauss–Seidel converges
+to), ``Λ = max(Λ − (v_n(λ) − v_target)/G_nn, 0)`` and ``λ_i = friction_impulse(λ_i − v_i(λ)/G_ii,
+share_i Λ)``, with ``G = J M⁻¹ Jᵀ`` the Delassus matrix in closed form. It is solved exactly:
+
+* **exact law** (:func:`contact_impulses_exact`): flight if the gap stays open without a normal
+  impulse (every impulse is then 0). Otherwise ``Λ`` is eliminated (it is affine in
+  ``λ_L + λ_R``) and the 27 stick / slide-forward / slide-backward combinations of the lateral and
+  the two wheel rows are each solved in closed form (a 2 × 2 system after substituting the
+  lateral row); the first combination, in order of fewer sliding rows, whose solution reproduces
+  its own modes is taken (if none does, the least inconsistent one);
+* **smooth law** (``ContactSmoothing.friction > 0``): :data:`NEWTON_STEPS` Newton steps on the
+  fixed-point residual, started from the exact law's solution (a 4 × 4 system with a unit
+  diagonal, eliminated without pivoting). Gradients take the implicit-function route: only the
+  last step's residual is differentiated, with its Jacobian held constant. With a static zero
+  temperature (the default :data:`~twipjax.dynamics.friction.EXACT_CONTACT`) the steps are
+  skipped; at a traced zero they stay at the exact solution (to round-off).
+
+The 27 combinations run as (27,)-wide arrays on the CPU and as unrolled scalar code on a GPU
+(:func:`contact_impulses_exact`; the same impulses either way).
 
 The step edge is treated as a drop in the ground height under the axle; rolling over the edge's
 corner is not modelled (the wheels leave the upper level when the axle passes the edge).
@@ -50,20 +86,22 @@ corner is not modelled (the wheels leave the upper level when the axle passes th
 
 from __future__ import annotations
 
+from numbers import Real
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from twipjax.dynamics.friction import EXACT_CONTACT, ContactSmoothing, friction_impulse
 from twipjax.dynamics.params import RobotParams
 from twipjax.dynamics.sensors import PlantKinematics, imu_acceleration
 from twipjax.dynamics.surface import Surface, friction_at, ground_height
 
-PGS_ITERATIONS = 12
-"""Projected Gauss–Seidel sweeps over the five contact impulses in every step."""
 PENETRATION_RECOVERY = 0.2
 """Fraction of a penetration removed per step."""
+NEWTON_STEPS = 3
+"""Newton steps of the smooth contact law, from the exact law's solution."""
 
 X, Y, Z, YAW, PITCH, WHEEL_L, WHEEL_R = range(7)
 
@@ -114,7 +152,7 @@ def _frames(yaw):
 
 
 def kinetic_energy(q, qd, params: RobotParams):
-    """Kinetic energy (J) of pendulum and wheels."""
+    """Kinetic energy (J) of pendulum and wheels (the Lagrangian's ``T``, in world coordinates)."""
     e_f, e_l = _frames(q[YAW])
     e_z = jnp.array([0.0, 0.0, 1.0])
     st, ct = jnp.sin(q[PITCH]), jnp.cos(q[PITCH])
@@ -148,26 +186,75 @@ def energy(state: FullState, params: RobotParams):
     return kinetic_energy(state.q, state.qd, params) + potential_energy(state.q, params)
 
 
+class MassTerms(NamedTuple):
+    """The closed-form pieces of ``M_h(θ)`` and its inverse (see the module docstring)."""
+
+    m_t: Any  # () kg
+    b: Any  # () kg·m, m_B l
+    d: Any  # () kg·m², D = m_B l² + I_1 − I_3
+    i_yaw: Any  # () kg·m², I_ψ(θ)
+    s_pitch: Any  # () kg·m², S_θ = I_p − b²/m_t
+    s_yaw: Any  # () kg·m², S_ψ = I_ψ − b² sin²θ / m_t
+    sin: Any  # () sinθ
+    cos: Any  # () cosθ
+
+
+def mass_terms(pitch, params: RobotParams) -> MassTerms:
+    """:class:`MassTerms` at pitch ``θ`` (rad)."""
+    m_t = params.m_body + 2.0 * params.m_wheel
+    b = params.m_body * params.l
+    d = params.m_body * params.l**2 + params.I_roll - params.I_yaw
+    s, c = jnp.sin(pitch), jnp.cos(pitch)
+    half = 0.5 * params.track
+    i_yaw = d * s * s + params.I_yaw + 2.0 * params.m_wheel * half**2 + 2.0 * params.K_wheel
+    s_pitch = params.I_pitch + params.m_body * params.l**2 - b * b / m_t
+    s_yaw = i_yaw - (b * s) ** 2 / m_t
+    return MassTerms(m_t, b, d, i_yaw, s_pitch, s_yaw, s, c)
+
+
+def heading_mass_matrix(pitch, params: RobotParams):
+    """(7, 7) ``M_h(θ)``, the mass matrix in heading-frame velocities ``ν``."""
+    t = mass_terms(pitch, params)
+    i_p = params.I_pitch + params.m_body * params.l**2
+    m = jnp.diag(jnp.stack([t.m_t, t.m_t, t.m_t, t.i_yaw, i_p + 0.0 * t.sin,
+                            params.J_wheel + 0.0 * t.sin, params.J_wheel + 0.0 * t.sin]))
+    bc, bs = t.b * t.cos, t.b * t.sin
+    return (m.at[0, PITCH].set(bc).at[PITCH, 0].set(bc)
+            .at[Z, PITCH].set(-bs).at[PITCH, Z].set(-bs)
+            .at[1, YAW].set(bs).at[YAW, 1].set(bs))
+
+
+def heading_bias(pitch, pitch_rate, yaw_rate, params: RobotParams):
+    """(7,) ``c_h``: Coriolis, centrifugal and gravity terms in the heading frame."""
+    t = mass_terms(pitch, params)
+    g = params.g
+    zero = jnp.zeros_like(t.sin)
+    return jnp.stack([
+        -t.b * t.sin * (pitch_rate**2 + yaw_rate**2),
+        2.0 * t.b * t.cos * pitch_rate * yaw_rate,
+        -t.b * t.cos * pitch_rate**2 + t.m_t * g,
+        2.0 * t.d * t.sin * t.cos * pitch_rate * yaw_rate,
+        -t.d * t.sin * t.cos * yaw_rate**2 - t.b * g * t.sin,
+        zero,
+        zero,
+    ])
+
+
+def _rotation(yaw):
+    """(7, 7) ``R(ψ)``: ``qd = R ν``."""
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    return jnp.eye(7).at[0, 0].set(c).at[0, 1].set(-s).at[1, 0].set(s).at[1, 1].set(c)
+
+
 def mass_matrix(q, params: RobotParams):
-    """(7, 7) mass matrix ``∂²T/∂qd²``."""
-    return jax.hessian(kinetic_energy, argnums=1)(q, jnp.zeros_like(q), params)
+    """(7, 7) world-frame mass matrix ``R M_h Rᵀ`` (closed form)."""
+    rot = _rotation(q[YAW])
+    return rot @ heading_mass_matrix(q[PITCH], params) @ rot.T
 
 
 def bias_forces(q, qd, params: RobotParams):
-    """(7,) Coriolis, centrifugal and gravity terms ``c(q, qd)`` (``M qdd = Q − c``)."""
-    dT_dqd = lambda qq: jax.grad(kinetic_energy, argnums=1)(qq, qd, params)  # noqa: E731
-    _, coriolis = jax.jvp(dT_dqd, (q,), (qd,))
-    return (
-        coriolis
-        - jax.grad(kinetic_energy, argnums=0)(q, qd, params)
-        + jax.grad(potential_energy)(q, params)
-    )
-
-
-def generalized_torque(wheel_torques):
-    """(7,) generalised forces of the two motors, ``(τ_L, τ_R)`` N·m."""
-    return jnp.zeros(7).at[PITCH].set(-jnp.sum(wheel_torques)).at[WHEEL_L].set(
-        wheel_torques[0]).at[WHEEL_R].set(wheel_torques[1])
+    """(7,) world-frame ``c(q, qd) = R c_h`` (``M qdd = Q − c``), closed form."""
+    return _rotation(q[YAW]) @ heading_bias(q[PITCH], qd[PITCH], qd[YAW], params)
 
 
 def contact_jacobian(q, params: RobotParams):
@@ -193,6 +280,234 @@ def wheel_contact_points(q, params: RobotParams):
     return jnp.stack([centre + half * e_l[:2], centre - half * e_l[:2]])
 
 
+class Delassus(NamedTuple):
+    """The distinct entries of ``G = J M⁻¹ Jᵀ`` (rows n, lat, L, R; units 1/kg) and the pieces of
+    ``M_h⁻¹`` that map impulses to velocity changes."""
+
+    nn: Any  # () G_nn = (M⁻¹)_zz
+    nw: Any  # () G_nL = G_nR = (M⁻¹)_fz
+    ll: Any  # () G_lat,lat = (M⁻¹)_ll
+    lw: Any  # () G_lat,R = −G_lat,L = h (M⁻¹)_lψ
+    ww: Any  # () G_LL = G_RR
+    lr: Any  # () G_LR
+    ff: Any  # () (M⁻¹)_ff
+    pf: Any  # () (M⁻¹)_θf
+    pz: Any  # () (M⁻¹)_θz
+    lyaw: Any  # () (M⁻¹)_lψ
+    yy: Any  # () (M⁻¹)_ψψ
+
+
+def delassus(t: MassTerms, params: RobotParams) -> Delassus:
+    """:class:`Delassus` from the Schur complements of ``M_h`` (closed form)."""
+    half, r = 0.5 * params.track, params.r
+    bc, bs = t.b * t.cos, t.b * t.sin
+    k = 1.0 / (t.m_t * t.m_t * t.s_pitch)
+    ff = 1.0 / t.m_t + bc * bc * k
+    zz = 1.0 / t.m_t + bs * bs * k
+    fz = -bc * bs * k
+    yy = 1.0 / t.s_yaw
+    lyaw = -bs / (t.m_t * t.s_yaw)
+    ll = 1.0 / t.m_t + bs * bs / (t.m_t * t.m_t * t.s_yaw)
+    return Delassus(
+        nn=zz, nw=fz, ll=ll, lw=half * lyaw,
+        ww=ff + half * half * yy + r * r / params.J_wheel,
+        lr=ff - half * half * yy,
+        ff=ff, pf=-bc / (t.m_t * t.s_pitch), pz=bs / (t.m_t * t.s_pitch), lyaw=lyaw, yy=yy,
+    )
+
+
+# Mode combinations of the (lateral, left, right) friction rows: 0 stick, +1 / −1 slide with
+# the sticking impulse positive / negative. Ordered by the number of sliding rows (stick first).
+COMBOS = tuple(sorted(
+    ((a, b, c) for a in (0, 1, -1) for b in (0, 1, -1) for c in (0, 1, -1)),
+    key=lambda m: (sum(x != 0 for x in m), [(0, 1, -1).index(x) for x in m])))
+
+
+def _fixed_point_residual(lam, v_free, g: Delassus, target, mu_s, mu_k, temperature, scale):
+    """(4,) ``λ − Φ(λ)``: the PGS fixed-point residual (rows n, lat, L, R; see the docstring)."""
+    ln, ll, lL, lR = lam[0], lam[1], lam[2], lam[3]
+    share = jnp.array([1.0, 0.5, 0.5])
+    vn = v_free[0] + g.nn * ln + g.nw * (lL + lR)
+    r_n = ln - jnp.maximum(ln - (vn - target) / g.nn, 0.0)
+    p_l = -(v_free[1] - g.lw * lL + g.lw * lR) / g.ll
+    p_L = -(v_free[2] + g.nw * ln - g.lw * ll + g.lr * lR) / g.ww
+    p_R = -(v_free[3] + g.nw * ln + g.lw * ll + g.lr * lL) / g.ww
+    p_req = jnp.stack([p_l, p_L, p_R])
+    f = jax.vmap(lambda p, ms, mk, sh: friction_impulse(p[None], sh * ln, ms, mk, temperature,
+                                                        sh * scale)[0])(p_req, mu_s, mu_k, share)
+    return jnp.concatenate([r_n[None], jnp.stack([ll, lL, lR]) - f])
+
+
+def _solve4(a, b):
+    """``a⁻¹ b`` for a (4, 4) system with a dominant unit diagonal (elimination, no pivoting)."""
+    a = [[a[i, j] for j in range(4)] for i in range(4)]
+    b = [b[i] for i in range(4)]
+    for k in range(4):
+        for i in range(k + 1, 4):
+            f = a[i][k] / a[k][k]
+            for j in range(k + 1, 4):
+                a[i][j] = a[i][j] - f * a[k][j]
+            b[i] = b[i] - f * b[k]
+    x = [None] * 4
+    for i in range(3, -1, -1):
+        acc = b[i]
+        for j in range(i + 1, 4):
+            acc = acc - a[i][j] * x[j]
+        x[i] = acc / a[i][i]
+    return jnp.stack(x)
+
+
+def contact_impulses_exact(v_free, g: Delassus, target, mu_s, mu_k, scale, *, unrolled=None):
+    """(4,) impulses ``(Λ, λ_lat, λ_L, λ_R)`` (N·s) of the exact law, by enumeration.
+
+    ``v_free``: (4,) contact velocities without impulses (m/s); ``target``: () m/s, the normal
+    velocity the contact enforces; ``mu_s``, ``mu_k``: (3,) coefficients of the (lateral, left,
+    right) rows; ``scale``: () N·s, normalises the inconsistency of the fallback choice.
+    ``unrolled`` (static): the 27 :data:`COMBOS` as unrolled scalar code or along a (27,) axis;
+    the two give the same impulses (tested). ``None`` picks unrolled on a GPU backend and the
+    vectorised form elsewhere (resolved at trace time).
+    """
+    if unrolled is None:
+        unrolled = jax.default_backend() == "gpu"
+    solve = _exact_unrolled if unrolled else _exact_vectorized
+    return solve(v_free, g, target, mu_s, mu_k, scale)
+
+
+def _exact_vectorized(v_free, g: Delassus, target, mu_s, mu_k, scale):
+    """:func:`contact_impulses_exact` with the 27 combinations along a (27,) axis."""
+    share = jnp.array([1.0, 0.5, 0.5])
+    k_slide = mu_k * share  # slide impulse per unit Λ
+    bound = mu_s * share  # static bound per unit Λ
+    a0 = (target - v_free[0]) / g.nn  # Λ = a0 + a1 (λ_L + λ_R)
+    a1 = -g.nw / g.nn
+    mode = jnp.asarray(COMBOS, dtype=float)  # (27, 3)
+    stick = mode == 0
+    sk = mode * k_slide  # σ k per row, (27, 3)
+    # Lateral row: λ_lat = c0 + cw (λ_L + λ_R) + cd (λ_R − λ_L) ... written per wheel as cL, cR
+    c0 = jnp.where(stick[:, 0], -v_free[1] / g.ll, sk[:, 0] * a0)
+    cL = jnp.where(stick[:, 0], g.lw / g.ll, sk[:, 0] * a1)
+    cR = jnp.where(stick[:, 0], -g.lw / g.ll, sk[:, 0] * a1)
+    # Left wheel row:  v_L = v_L0 + G_nw Λ − G_lw λ_lat + G_ww λ_L + G_lr λ_R
+    aLL = jnp.where(stick[:, 1], g.ww + g.nw * a1 - g.lw * cL, 1.0 - sk[:, 1] * a1)
+    aLR = jnp.where(stick[:, 1], g.lr + g.nw * a1 - g.lw * cR, -sk[:, 1] * a1)
+    eL = jnp.where(stick[:, 1], -(v_free[2] + g.nw * a0 - g.lw * c0), sk[:, 1] * a0)
+    # Right wheel row: v_R = v_R0 + G_nw Λ + G_lw λ_lat + G_lr λ_L + G_ww λ_R
+    aRL = jnp.where(stick[:, 2], g.lr + g.nw * a1 + g.lw * cL, -sk[:, 2] * a1)
+    aRR = jnp.where(stick[:, 2], g.ww + g.nw * a1 + g.lw * cR, 1.0 - sk[:, 2] * a1)
+    eR = jnp.where(stick[:, 2], -(v_free[3] + g.nw * a0 + g.lw * c0), sk[:, 2] * a0)
+    det = aLL * aRR - aLR * aRL
+    det = jnp.where(det == 0, 1.0, det)
+    lL = (eL * aRR - aLR * eR) / det
+    lR = (aLL * eR - eL * aRL) / det
+    ll = c0 + cL * lL + cR * lR
+    ln = a0 + a1 * (lL + lR)
+    # Each row's sticking impulse given the others, and whether the law reproduces the mode.
+    p = jnp.stack([
+        -(v_free[1] - g.lw * lL + g.lw * lR) / g.ll,
+        -(v_free[2] + g.nw * ln - g.lw * ll + g.lr * lR) / g.ww,
+        -(v_free[3] + g.nw * ln + g.lw * ll + g.lr * lL) / g.ww,
+    ], axis=-1)  # (27, 3)
+    margin = bound * ln[:, None] - jnp.abs(p)  # > 0: the law sticks
+    bad = jnp.where(stick, jnp.maximum(-margin, 0.0),
+                    jnp.maximum(margin, 0.0) + jnp.maximum(-mode * p, 0.0))
+    ok = jnp.all(jnp.where(stick, margin > 0, (margin <= 0) & (mode * p > 0)), axis=-1) & (ln > 0)
+    # the first consistent combination (scores below −900 in combination order), else the least
+    # inconsistent one (a 1e-9 rank offset breaks ties); min + compare, cheaper than an argmin
+    rank = jnp.arange(27.0)
+    score = jnp.where(ok, rank - 1e3, (jnp.sum(bad, axis=-1) + jnp.maximum(-ln, 0.0)) / scale
+                      + 1e-9 * rank)
+    pick = score == jnp.min(score)
+    contact = jnp.stack([jnp.sum(jnp.where(pick, x, 0.0)) for x in (ln, ll, lL, lR)])
+    return jnp.where(a0 <= 0, 0.0, contact)  # flight: the gap stays open without any impulse
+
+
+def _exact_unrolled(v_free, g: Delassus, target, mu_s, mu_k, scale):
+    """:func:`contact_impulses_exact` with the 27 combinations unrolled, their modes known at
+    trace time (a few dozen scalar operations each) and the choice a running select: no
+    (27,)-arrays, which suits XLA:GPU; XLA:CPU runs it far slower (measured ~220 µs per
+    env-step at batch 1 024, against ~0.6 µs for the vectorised form)."""
+    v_free, g, target, mu_s, mu_k, scale = jax.lax.optimization_barrier(
+        (v_free, g, target, mu_s, mu_k, scale))  # keep XLA from re-fusing the shared inputs
+    share = (1.0, 0.5, 0.5)
+    k = [mu_k[i] * share[i] for i in range(3)]  # slide impulse per unit Λ
+    bound = [mu_s[i] * share[i] for i in range(3)]  # static bound per unit Λ
+    a0 = (target - v_free[0]) / g.nn  # Λ = a0 + a1 (λ_L + λ_R)
+    a1 = -g.nw / g.nn
+    inv_ll, inv_ww = 1.0 / g.ll, 1.0 / g.ww
+    # Lateral row as λ_lat = c0 + cL λ_L + cR λ_R, per mode
+    lateral = {0: (-v_free[1] * inv_ll, g.lw * inv_ll, -g.lw * inv_ll)}
+    for sg in (1, -1):
+        lateral[sg] = (sg * k[0] * a0, sg * k[0] * a1, sg * k[0] * a1)
+    # Wheel rows (coefficients of λ_L, λ_R and right-hand side), per (wheel mode, lateral mode):
+    #   v_L = v_L0 + G_nw Λ − G_lw λ_lat + G_ww λ_L + G_lr λ_R
+    #   v_R = v_R0 + G_nw Λ + G_lw λ_lat + G_lr λ_L + G_ww λ_R
+    left, right = {}, {}
+    for ml, (c0, cL, cR) in lateral.items():
+        left[0, ml] = (g.ww + g.nw * a1 - g.lw * cL, g.lr + g.nw * a1 - g.lw * cR,
+                       -(v_free[2] + g.nw * a0 - g.lw * c0))
+        right[0, ml] = (g.lr + g.nw * a1 + g.lw * cL, g.ww + g.nw * a1 + g.lw * cR,
+                        -(v_free[3] + g.nw * a0 + g.lw * c0))
+        for sg in (1, -1):
+            left[sg, ml] = (1.0 - sg * k[1] * a1, -sg * k[1] * a1, sg * k[1] * a0)
+            right[sg, ml] = (-sg * k[2] * a1, 1.0 - sg * k[2] * a1, sg * k[2] * a0)
+
+    best = jnp.full_like(a0, jnp.inf)
+    chosen = [jnp.zeros_like(a0)] * 4
+    for ml, mL, mR in COMBOS:
+        c0, cL, cR = lateral[ml]
+        aLL, aLR, eL = left[mL, ml]
+        aRL, aRR, eR = right[mR, ml]
+        inv_det = 1.0 / (aLL * aRR - aLR * aRL)
+        lL = (eL * aRR - aLR * eR) * inv_det
+        lR = (aLL * eR - eL * aRL) * inv_det
+        ll = c0 + cL * lL + cR * lR
+        ln = a0 + a1 * (lL + lR)
+        x = (ll, lL, lR)
+        bad = jnp.maximum(-ln, 0.0)
+        ok = ln > 0
+        for row, mode in enumerate((ml, mL, mR)):
+            if mode == 0:  # sticking: v_i = 0, so the sticking impulse is λ_i itself
+                p = x[row]
+            elif row == 0:
+                p = -(v_free[1] - g.lw * lL + g.lw * lR) * inv_ll
+            elif row == 1:
+                p = -(v_free[2] + g.nw * ln - g.lw * ll + g.lr * lR) * inv_ww
+            else:
+                p = -(v_free[3] + g.nw * ln + g.lw * ll + g.lr * lL) * inv_ww
+            margin = bound[row] * ln - jnp.abs(p)  # > 0: the law sticks
+            if mode == 0:
+                ok = ok & (margin > 0)
+                bad = bad + jnp.maximum(-margin, 0.0)
+            else:
+                ok = ok & (margin <= 0) & (mode * p > 0)
+                bad = bad + jnp.maximum(margin, 0.0) + jnp.maximum(-mode * p, 0.0)
+        score = jnp.where(ok, -1.0, bad / scale)
+        take = score < best  # the first consistent combination, else the least inconsistent
+        best = jnp.where(take, score, best)
+        chosen = [jnp.where(take, new, old) for new, old in zip((ln, ll, lL, lR), chosen)]
+    flight = a0 <= 0  # the gap stays open without any impulse: every impulse is 0
+    return jnp.stack([jnp.where(flight, 0.0, c) for c in chosen])
+
+
+def contact_conditions(q, params: RobotParams, surface: Surface, smoothing: ContactSmoothing,
+                       dt: float):
+    """``((μ_s, μ_k) under the left wheel, the same under the right, v_target)``: the friction
+    under each contact point and the normal velocity (m/s) the speculative contact enforces."""
+    points = wheel_contact_points(q, params)
+    mu_l = friction_at(surface, points[0, 0], points[0, 1], smoothing.terrain)
+    mu_r = friction_at(surface, points[1, 0], points[1, 1], smoothing.terrain)
+    ground = jnp.maximum(
+        ground_height(surface, points[0, 0], smoothing.terrain),
+        ground_height(surface, points[1, 0], smoothing.terrain),
+    )
+    gap = q[Z] - params.r - ground
+    return mu_l, mu_r, jnp.where(gap > 0, -gap / dt, -PENETRATION_RECOVERY * gap / dt)
+
+
+def _static_zero(x) -> bool:
+    return isinstance(x, (Real, np.ndarray, np.generic)) and np.ndim(x) == 0 and float(x) == 0.0
+
+
 def step_with_contact(
     state: FullState,
     wheel_torques,
@@ -208,50 +523,65 @@ def step_with_contact(
     """
     q, qd = state.q, state.qd
     tau = jnp.clip(wheel_torques, -params.torque_max, params.torque_max)
-    m = mass_matrix(q, params)
-    force = generalized_torque(tau) - bias_forces(q, qd, params)
-    qd_free = qd + dt * jnp.linalg.solve(m, force)
+    cy, sy = jnp.cos(q[YAW]), jnp.sin(q[YAW])
+    u_f = cy * qd[X] + sy * qd[Y]
+    u_l = -sy * qd[X] + cy * qd[Y]
+    zd, w, p = qd[Z], qd[YAW], qd[PITCH]
+    t = mass_terms(q[PITCH], params)
+    bc, bs = t.b * t.cos, t.b * t.sin
+    half, r, jw = 0.5 * params.track, params.r, params.J_wheel
 
-    jac = contact_jacobian(q, params)
-    w = jnp.linalg.solve(m, jac.T)  # (7, 4) velocity response to unit impulses
-    g = jac @ w  # (4, 4) Delassus matrix
-    v_free = jac @ qd_free
+    # Free accelerations: M_h a = Q_h − c_h, by the two Schur complements.
+    h_f = bs * (p * p + w * w)
+    h_l = -2.0 * bc * p * w
+    h_z = bc * p * p - t.m_t * params.g
+    h_w = -2.0 * t.d * t.sin * t.cos * p * w
+    h_p = t.d * t.sin * t.cos * w * w + bs * params.g - (tau[0] + tau[1])
+    a_p = (h_p - (bc * h_f - bs * h_z) / t.m_t) / t.s_pitch
+    a_f = (h_f - bc * a_p) / t.m_t
+    a_z = (h_z + bs * a_p) / t.m_t
+    a_w = (h_w - bs * h_l / t.m_t) / t.s_yaw
+    a_l = (h_l - bs * a_w) / t.m_t
+    u_f, u_l, zd = u_f + dt * a_f, u_l + dt * a_l, zd + dt * a_z
+    w, p = w + dt * a_w, p + dt * a_p
+    wl, wr = qd[WHEEL_L] + dt * tau[0] / jw, qd[WHEEL_R] + dt * tau[1] / jw
 
-    points = wheel_contact_points(q, params)
-    mu_l = friction_at(surface, points[0, 0], points[0, 1], smoothing.terrain)
-    mu_r = friction_at(surface, points[1, 0], points[1, 1], smoothing.terrain)
-    h = jnp.maximum(
-        ground_height(surface, points[0, 0], smoothing.terrain),
-        ground_height(surface, points[1, 0], smoothing.terrain),
-    )
-    gap = q[Z] - params.r - h
-    target = jnp.where(gap > 0, -gap / dt, -PENETRATION_RECOVERY * gap / dt)
-    scale = (params.m_body + 2.0 * params.m_wheel) * params.g * dt
-    # (row, static coefficient, kinetic coefficient, share of the normal impulse)
-    frictions = (
-        (1, 0.5 * (mu_l[0] + mu_r[0]), 0.5 * (mu_l[1] + mu_r[1]), 1.0),
-        (2, mu_l[0], mu_l[1], 0.5),
-        (3, mu_r[0], mu_r[1], 0.5),
-    )
+    g = delassus(t, params)
+    v_free = jnp.stack([zd, u_l, u_f - half * w - r * wl, u_f + half * w - r * wr])
+    mu_l, mu_r, target = contact_conditions(q, params, surface, smoothing, dt)
+    scale = t.m_t * params.g * dt
+    mu_s = jnp.stack([0.5 * (mu_l[0] + mu_r[0]), mu_l[0], mu_r[0]])
+    mu_k = jnp.stack([0.5 * (mu_l[1] + mu_r[1]), mu_l[1], mu_r[1]])
+    lam = contact_impulses_exact(v_free, g, target, mu_s, mu_k, scale)
+    if not _static_zero(smoothing.friction):
+        args = (v_free, g, target, mu_s, mu_k, smoothing.friction, scale)
+        fixed = jax.lax.stop_gradient(args)
 
-    def sweep(_, lam):
-        vn = v_free[0] + g[0] @ lam
-        lam = lam.at[0].set(jnp.maximum(lam[0] - (vn - target) / g[0, 0], 0.0))
-        for row, mu_s, mu_k, share in frictions:
-            slip = v_free[row] + g[row] @ lam
-            p_req = lam[row] - slip / g[row, row]
-            p = friction_impulse(p_req[None], share * lam[0], mu_s, mu_k, smoothing.friction,
-                                 share * scale)
-            lam = lam.at[row].set(p[0])
-        return lam
+        def residual(x, a):
+            return _fixed_point_residual(x, *a)
 
-    lam = jax.lax.fori_loop(0, PGS_ITERATIONS, sweep, jnp.zeros(4), unroll=True)
-    qd_new = qd_free + w @ lam
+        lam = jax.lax.stop_gradient(lam)
+        for _ in range(NEWTON_STEPS - 1):
+            lam = lam - _solve4(jax.jacfwd(residual)(lam, fixed), residual(lam, fixed))
+        # The last step's Jacobian is a constant: its derivative is the implicit-function one,
+        # dλ = −(∂R/∂λ)⁻¹ ∂R/∂args, with no reverse pass through the Newton iterations.
+        jac = jax.lax.stop_gradient(jax.jacfwd(residual)(lam, fixed))
+        lam = lam - _solve4(jac, residual(lam, args))
+
+    ln, ll, lL, lR = lam[0], lam[1], lam[2], lam[3]
+    s_w, d_w = lL + lR, half * (lR - lL)
+    u_f = u_f + g.ff * s_w + g.nw * ln
+    zd = zd + g.nw * s_w + g.nn * ln
+    p = p + g.pf * s_w + g.pz * ln
+    u_l = u_l + g.ll * ll + g.lyaw * d_w
+    w = w + g.lyaw * ll + g.yy * d_w
+    wl, wr = wl - r * lL / jw, wr - r * lR / jw
+    qd_new = jnp.stack([cy * u_f - sy * u_l, sy * u_f + cy * u_l, zd, w, p, wl, wr])
     new = FullState(q + dt * qd_new, qd_new)
     info = FullContactInfo(
-        normal_force=lam[0] / dt,
-        friction_force=jnp.stack([lam[2], lam[3]]) / dt,
-        lateral_force=lam[1] / dt,
+        normal_force=ln / dt,
+        friction_force=jnp.stack([lL, lR]) / dt,
+        lateral_force=ll / dt,
         mu_s=jnp.stack([mu_l[0], mu_r[0]]),
         mu_k=jnp.stack([mu_l[1], mu_r[1]]),
     )

@@ -6,14 +6,14 @@ Parameters (:class:`Unconstrained`) are mapped so that every constraint holds by
 SwitchingParams`) ``ρ_off = exp(−softplus(b))`` and ``τ_ζ``, ``w``, ``k_μ``, ``k_a`` = ``exp(z)``.
 No clipping is ever applied after an update. Which of them are tuned is a static tuple of
 :data:`TUNABLE` names (``fields``); the others keep ``base``'s values, and their gradients are
-exactly zero. The yaw gains are not tuned: the training plant is the longitudinal model, which
-has no yaw.
+exactly zero. The yaw gains ``(K_Pψ, K_Iψ) = exp(z)`` (both > 0) are tunable on the full plant
+(``plant="full"``); the longitudinal model has no yaw, so there their gradient is zero.
 
 Loss (:func:`batch_loss`), the mean over a batch of sampled examples (the Monte-Carlo
 distributions of :mod:`twipjax.optimize.monte_carlo`) of per-period averages over the horizon::
 
     w_pitch θ² + w_track (V − V_ref)² + w_slip s̄² + w_effort (τ/τ_max)² + w_fall softplus((|θ| − θ_0)/δ)²
-        + w_chatter ((τ_k − τ_{k−1}) / τ_max)²
+        + w_chatter ((τ_k − τ_{k−1}) / τ_max)² + w_yaw (ψ̇ − ψ̇_ref)²
 
 with s̄ the mean wheel slip (m/s), τ the total torque (τ_max: both motors' limit, so each ratio
 is at most 1), the chattering term the period-to-period torque jump, and the fall barrier
@@ -21,7 +21,8 @@ is at most 1), the chattering term the period-to-period torque jump, and the fal
 which grows steeply as |θ| approaches the 50° cut-off; a fall freezes the plant at > 50°, so a
 fallen example keeps paying the barrier for the rest of the horizon. Default weights
 (:class:`LossWeights`) make the terms comparable for a good controller: 1/rad², 1 s²/m²,
-1 s²/m², 0.01, 0.1 and 0 (the chattering term is off unless asked for).
+1 s²/m², 0.01, 0.1, 0 (the chattering term is off unless asked for) and 1 s²/rad² (zero on
+the longitudinal plant, which has no yaw).
 
 It is computed on the smooth model: the limiter at temperature ``T`` (annealed by the caller) and
 the stick/slip friction at ``friction_temperature``. Long unstable rollouts explode gradients;
@@ -40,7 +41,7 @@ import numpy as np
 
 from twipjax import sim
 from twipjax.control.controller import ControllerParams, Reference
-from twipjax.dynamics import longitudinal
+from twipjax.dynamics import full, longitudinal
 from twipjax.dynamics.friction import ContactSmoothing
 from twipjax.dynamics.params import RobotParams
 from twipjax.optimize import monte_carlo as mc
@@ -60,13 +61,17 @@ class Unconstrained(NamedTuple):
     log_blend_width: Any = 0.0  # () z, w = exp(z)
     log_friction_gain: Any = 0.0  # () z, k_μ = exp(z)
     log_demand_gain: Any = 0.0  # () z, k_a = exp(z)
+    log_yaw_gains: Any = (0.0, 0.0)  # (2,) z, (K_Pψ, K_Iψ) = exp(z)
 
 
 TUNABLE = ("gains", "eta_threshold", "alpha", "release_ratio", "indicator_time_constant",
-           "blend_width", "friction_gain", "demand_gain")
+           "blend_width", "friction_gain", "demand_gain", "yaw_gains")
 """Names accepted in ``fields``."""
 PAPER_FIELDS = ("gains", "eta_threshold", "alpha")
 """What the default tuning run tunes."""
+FULL_FIELDS = PAPER_FIELDS + ("yaw_gains",)
+"""What a tuning run on the full plant tunes."""
+_SIZES = {"log_neg_gains": 4, "log_yaw_gains": 2}
 FLOOR = 1e-4
 """Where a zero-valued positive field enters the exp map (its log would be −inf)."""
 
@@ -78,6 +83,7 @@ class LossWeights(NamedTuple):
     effort: float = 0.01
     fall: float = 0.1
     chatter: float = 0.0
+    yaw: float = 1.0
 
 
 def check_fields(fields) -> tuple:
@@ -102,6 +108,7 @@ def to_controller(u: Unconstrained, base: ControllerParams,
         "gains": lambda: -jnp.exp(u.log_neg_gains),
         "eta_threshold": lambda: jnp.exp(u.log_eta),
         "alpha": lambda: _unit_ratio(u.alpha_raw),
+        "yaw_gains": lambda: jnp.exp(jnp.asarray(u.log_yaw_gains)),
     }
     switch = {
         "release_ratio": lambda: _unit_ratio(u.release_raw),
@@ -138,23 +145,39 @@ def from_controller(params: ControllerParams, alpha_cap: float = 0.99) -> Uncons
         log_blend_width=_log(sw.blend_width),
         log_friction_gain=_log(sw.friction_gain),
         log_demand_gain=_log(sw.demand_gain),
+        log_yaw_gains=_log(params.yaw_gains),
     )
 
 
 def example_loss(index, u: Unconstrained, base: ControllerParams, seed, dist: mc.Distributions,
                  nominal: RobotParams, steps: int, horizon, temperature, friction_temperature,
                  weights: LossWeights = LossWeights(), scenario: str = "random",
-                 fields: tuple = PAPER_FIELDS, remat: bool = False):
-    """Loss of one sampled example (see the module docstring); ``index`` picks the sample."""
+                 fields: tuple = PAPER_FIELDS, remat: bool = False, plant: str = "longitudinal",
+                 yaw_rate_ref: tuple = (0.0, 0.0)):
+    """Loss of one sampled example (see the module docstring); ``index`` picks the sample.
+
+    ``plant`` (static): ``"longitudinal"`` or ``"full"``. ``yaw_rate_ref`` (static ``(low,
+    high)`` rad/s): the yaw-rate reference ψ̇_ref, uniform on that range, applies from the
+    sample's ``t_step`` on (0 before), with V_ref's step."""
     key = jax.random.fold_in(jax.random.PRNGKey(seed), index)
     k_params, _, k_noise = jax.random.split(key, 3)  # the same streams as the Monte-Carlo's
     p = mc.sample_params(k_params, dist, scenario)
     robot = mc.perturbed_robot(p, nominal)
     ctrl = to_controller(u, base, fields)._replace(temperature=temperature)
-    init = longitudinal.rolling_state(robot, pitch=p.initial_pitch, v=p.v_initial)
+    if plant == "full":
+        init = full.rolling_state(robot, pitch=p.initial_pitch, v=p.v_initial)
+    elif plant == "longitudinal":
+        init = longitudinal.rolling_state(robot, pitch=p.initial_pitch, v=p.v_initial)
+    else:
+        raise ValueError(f"plant {plant!r}: tuning runs on 'longitudinal' or 'full'")
+
+    # ψ̇_ref from its own stream (fold_in(key, 21)): every other draw stays the Monte-Carlo's
+    yaw_ref = jax.random.uniform(jax.random.fold_in(key, 21), (), minval=yaw_rate_ref[0],
+                                 maxval=yaw_rate_ref[1])
 
     def reference(t):
-        return Reference(jnp.where(t < p.t_step, p.v_start, p.v_end), jnp.zeros_like(t))
+        after = t >= p.t_step
+        return Reference(jnp.where(after, p.v_end, p.v_start), jnp.where(after, yaw_ref, 0.0 * t))
 
     theta0 = jnp.radians(FALL_BARRIER_DEG)
     width = jnp.radians(FALL_BARRIER_WIDTH_DEG)
@@ -169,11 +192,12 @@ def example_loss(index, u: Unconstrained, base: ControllerParams, seed, dist: mc
                 + weights.slip * slip**2
                 + weights.effort * (row.info.tau / scale) ** 2
                 + weights.fall * barrier
-                + weights.chatter * ((row.info.tau - tau_prev) / scale) ** 2)
+                + weights.chatter * ((row.info.tau - tau_prev) / scale) ** 2
+                + weights.yaw * (row.yaw_rate - row.yaw_rate_ref) ** 2)
         return total + on * term, row.info.tau
 
     total, _ = sim.simulate_reduce(
-        "longitudinal", init, reference, steps, robot, mc.sample_surface(p), ctrl, reduce,
+        plant, init, reference, steps, robot, mc.sample_surface(p), ctrl, reduce,
         (jnp.zeros(()), jnp.zeros(())), mc.sample_sensors(p), k_noise,
         ContactSmoothing(friction=friction_temperature), remat=remat)
     return total / jnp.maximum(jnp.minimum(horizon, steps), 1)
@@ -181,18 +205,20 @@ def example_loss(index, u: Unconstrained, base: ControllerParams, seed, dist: mc
 
 def batch_loss(u, indices, base, seed, dist, nominal, steps, horizon, temperature,
                friction_temperature, weights=LossWeights(), scenario="random",
-               fields=PAPER_FIELDS, remat=False):
+               fields=PAPER_FIELDS, remat=False, plant="longitudinal", yaw_rate_ref=(0.0, 0.0)):
     """Mean :func:`example_loss` over an index batch (vmapped); ``remat``: see
     :func:`twipjax.sim.simulate_reduce`."""
     losses = jax.vmap(lambda i: example_loss(i, u, base, seed, dist, nominal, steps, horizon,
                                              temperature, friction_temperature, weights,
-                                             scenario, fields, remat))(indices)
+                                             scenario, fields, remat, plant,
+                                             yaw_rate_ref))(indices)
     return jnp.mean(losses)
 
 
 def batch_value_and_grad(u, indices, base, seed, dist, nominal, steps, horizon, temperature,
                          friction_temperature, weights=LossWeights(), scenario="random",
-                         fields=PAPER_FIELDS, remat=False):
+                         fields=PAPER_FIELDS, remat=False, plant="longitudinal",
+                         yaw_rate_ref=(0.0, 0.0)):
     """``(loss, grads, dropped)``: the mean loss and gradient over the examples of the batch
     whose own loss and gradient are finite, and how many were dropped.
 
@@ -206,7 +232,8 @@ def batch_value_and_grad(u, indices, base, seed, dist, nominal, steps, horizon, 
         return jax.value_and_grad(lambda v: example_loss(i, v, base, seed, dist, nominal, steps,
                                                          horizon, temperature,
                                                          friction_temperature, weights, scenario,
-                                                         fields, remat))(u)
+                                                         fields, remat, plant,
+                                                         yaw_rate_ref))(u)
 
     losses, grads = jax.vmap(one)(indices)
     ok = jnp.isfinite(losses)
@@ -237,13 +264,13 @@ def unflatten(v, fields: tuple | None = None, template: Unconstrained | None = N
     """Inverse of :func:`flatten`; slots not in ``fields`` come from ``template`` (default 0)."""
     v = jnp.asarray(v)
     names = Unconstrained._fields if fields is None else [SLOTS[f] for f in TUNABLE if f in fields]
-    out = {n: jnp.zeros(4 if n == "log_neg_gains" else ()) for n in Unconstrained._fields}
+    out = {n: jnp.zeros(_SIZES.get(n, ())) for n in Unconstrained._fields}
     if template is not None:
         out.update(template._asdict())
     i = 0
     for n in names:
-        size = 4 if n == "log_neg_gains" else 1
-        out[n] = v[i:i + size] if size == 4 else v[i]
+        size = _SIZES.get(n, 1)
+        out[n] = v[i:i + size] if n in _SIZES else v[i]
         i += size
     if i != v.shape[0]:
         raise ValueError(f"unflatten: expected {i} values for {names}, got {v.shape[0]}")
