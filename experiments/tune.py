@@ -1,7 +1,7 @@
 """Gradient tuning of the proposed controller's gains, η* and α, validated on the exact law.
 
     python experiments/tune.py --out DIR [--steps K] [--batch B] [--robot robot.json]
-        [--init paper] [--seed S] [--resume] [--quick]
+        [--init paper] [--seed S] [--resume] [--quick] [--plant longitudinal|full]
 
 Trains on the smooth relaxation (limiter temperature annealed 0.1 -> 0.01, smooth friction) over
 batches of Monte-Carlo surfaces with optax Adam and global-norm clipping, checkpointing atomically
@@ -11,6 +11,11 @@ is logged. Then it freezes the tuned law into ``DIR/frozen_controller.json``, ch
 gradient against finite differences of the exact law, measures the relaxation gap, evaluates the
 exact tuned controller against the paper's on held-out surfaces (a different seed) and on MJX,
 runs a CMA-ES baseline with the same simulation budget, and draws the figures.
+
+``--plant full`` trains on the full 3D plant and tunes the yaw gains with the rest
+(``tuning.FULL_FIELDS``): half the training examples have their ice under one wheel and every
+reference gets a yaw-rate step U(−1, 1) rad/s at its t_step; the held-out surfaces all have the
+ice under one wheel, and the tuned law is also evaluated with the paper's yaw gains.
 """
 
 from __future__ import annotations
@@ -41,6 +46,8 @@ from twipjax.scenarios import stack  # noqa: E402
 
 CHECKPOINT_SCHEMA = "twipjax.tune_checkpoint"
 DT = 1e-3
+FULL_ONE_WHEEL_PROB = 0.5  # --plant full: share of training examples with ice under one wheel
+FULL_YAW_RATE_REF = (-1.0, 1.0)  # rad/s, --plant full: yaw-rate references (from t_step on)
 
 
 def parse(argv):
@@ -61,6 +68,10 @@ def parse(argv):
                          "detected by its SHA-256, is refused)")
     ap.add_argument("--checkpoint-every", type=int, default=5, metavar="K",
                     help="write the checkpoint every K optimiser steps (default 5)")
+    ap.add_argument("--plant", default="longitudinal", choices=("longitudinal", "full"),
+                    help="training and held-out plant; full also tunes the yaw gains, trains with "
+                         "one-wheel ice (half the examples) and yaw-rate references "
+                         "U(-1, 1) rad/s, and holds out one-wheel surfaces only")
     ap.add_argument("--quick", action="store_true", help="a tiny run for tests")
     ap.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -89,6 +100,11 @@ def main(argv=None):
     quick = args.quick
     steps_sim = 1500 if quick else 6000  # compiled horizon, periods
     dist = mc.Distributions()
+    full_plant = args.plant == "full"
+    fields = tu.FULL_FIELDS if full_plant else tu.PAPER_FIELDS
+    yaw_range = FULL_YAW_RATE_REF if full_plant else (0.0, 0.0)
+    if full_plant:
+        dist = dist._replace(one_wheel_prob=FULL_ONE_WHEEL_PROB)
     keep = 1.0 if args.estimator_gradients == "on" else 0.0
     base = f32(paper_controller("proposed", model=robot, estimator_gradients=keep))
     u0 = f32(tu.from_controller(paper_controller("proposed", model=robot)))
@@ -98,20 +114,25 @@ def main(argv=None):
               "quick": quick, "horizon_periods": steps_sim, "robot": robot._asdict(),
               "weights": tu.LossWeights()._asdict(), "init": args.init,
               "distributions": dist._asdict()}
+    if full_plant:
+        config.update(plant=args.plant, fields=list(fields), yaw_rate_ref=list(yaw_range))
     digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16]
     args.out.mkdir(parents=True, exist_ok=True)
     ckpt_path = args.out / "checkpoint.json"
 
     def loss_fn(u, indices, horizon, temperature, friction_t, seed):
         return tu.batch_loss(u, indices, base, seed, dist, robot, steps_sim, horizon, temperature,
-                             friction_t)
+                             friction_t, fields=fields, plant=args.plant, yaw_rate_ref=yaw_range)
 
     value_and_grad = jax.jit(jax.value_and_grad(loss_fn))
     masked_value_and_grad = jax.jit(
         lambda u, idx, horizon, temperature, friction_t, seed: tu.batch_value_and_grad(
-            u, idx, base, seed, dist, robot, steps_sim, horizon, temperature, friction_t))
+            u, idx, base, seed, dist, robot, steps_sim, horizon, temperature, friction_t,
+            fields=fields, plant=args.plant, yaw_rate_ref=yaw_range))
     exact_loss = jax.jit(lambda u, idx, seed: tu.batch_loss(u, idx, base, seed, dist, robot,
-                                                            steps_sim, steps_sim, 0.0, 0.0))
+                                                            steps_sim, steps_sim, 0.0, 0.0,
+                                                            fields=fields, plant=args.plant,
+                                                            yaw_rate_ref=yaw_range))
 
     u, opt_state, start, history = u0, optimizer.init(u0), 0, []
     if args.resume and ckpt_path.exists():
@@ -150,13 +171,14 @@ def main(argv=None):
         dropped = int(dropped)
         u, opt_state, skipped = tu.safe_update(optimizer, loss, grads, opt_state, u)
         finite = not skipped
-        ctrl = tu.to_controller(u, base)
+        ctrl = tu.to_controller(u, base, fields)
         history.append({"step": k, "loss": float(loss) if finite else None, "skipped": not finite,
                         "dropped_examples": dropped,
                         "temperature": temperature, "horizon_s": horizon * DT,
                         "env_steps": (k + 1) * env_per_step,
                         "eta_threshold": float(ctrl.eta_threshold), "alpha": float(ctrl.alpha),
-                        "gains": np.asarray(ctrl.gains).tolist()})
+                        "gains": np.asarray(ctrl.gains).tolist(),
+                        **({"yaw_gains": np.asarray(ctrl.yaw_gains).tolist()} if full_plant else {})})
         if not finite:
             tqdm.write(f"step {k}: non-finite loss or gradient; update skipped")
         elif dropped:
@@ -172,7 +194,7 @@ def main(argv=None):
             return
     bar.close()
     train_time = time.time() - t_train
-    tuned = tu.to_controller(u, base)._replace(temperature=0.0)
+    tuned = tu.to_controller(u, base, fields)._replace(temperature=0.0)
     paper = base
 
     # Freeze ---------------------------------------------------------------------------------
@@ -184,7 +206,7 @@ def main(argv=None):
         jax.tree.map(np.asarray, tuned)._replace(
             mode=2, model=robot, dt=exact.dt, encoder_period=exact.encoder_period,
             mtt_slew_rate=exact.mtt_slew_rate, filter_time_constant=exact.filter_time_constant,
-            yaw_gains=exact.yaw_gains),
+            yaw_gains=np.asarray(tuned.yaw_gains, float) if full_plant else exact.yaw_gains),
         {"source": f"experiments/tune.py ({args.steps} steps, batch {args.batch})",
          "loss": final_loss, "seed": args.seed, "git_commit": git_commit()}))
     frozen.save(args.out / "frozen_controller.json")
@@ -217,17 +239,21 @@ def main(argv=None):
 
     # Held-out Monte-Carlo with the exact controllers --------------------------------------------
     n_eval = 64 if quick else 1000
-    ctrls = stack([jax.tree.map(np.asarray, paper), jax.tree.map(np.asarray, tuned)])
-    ctrls = f32(ctrls)
-    run = jax.jit(lambda idx: mc.run_chunk(idx, args.seed + 1000, dist, robot, ctrls,
-                                           duration=steps_sim * DT))
+    names, held, held_dist = ["paper", "tuned"], [paper, tuned], dist
+    if full_plant:  # one-wheel surfaces only; and the tuned law with the paper's yaw gains
+        held_dist = dist._replace(one_wheel_prob=1.0)
+        names.append("tuned_paper_yaw_gains")
+        held.append(tuned._replace(yaw_gains=paper.yaw_gains))
+    ctrls = f32(stack([jax.tree.map(np.asarray, c) for c in held]))
+    run = jax.jit(lambda idx: mc.run_chunk(idx, args.seed + 1000, held_dist, robot, ctrls,
+                                           args.plant, duration=steps_sim * DT))
     outcomes = {}
     for a in range(0, n_eval, 512):
         _, o = run(jnp.arange(a, min(a + 512, n_eval)))
         for k2 in o._fields:
             outcomes.setdefault(k2, []).append(np.asarray(getattr(o, k2)))
     outcomes = {k2: np.concatenate(v) for k2, v in outcomes.items()}
-    held_out = mc.summarize(outcomes, ["paper", "tuned"])
+    held_out = mc.summarize(outcomes, names)
 
     # MJX check of the four paper scenarios -------------------------------------------------------
     mjx_result = None
@@ -292,9 +318,13 @@ def main(argv=None):
         "skipped_steps": sum(bool(h["skipped"]) for h in history),
         "dropped_examples": sum(h.get("dropped_examples", 0) for h in history),
         "tuned": {"gains": np.asarray(tuned.gains).tolist(),
-                  "eta_threshold": float(tuned.eta_threshold), "alpha": float(tuned.alpha)},
+                  "eta_threshold": float(tuned.eta_threshold), "alpha": float(tuned.alpha),
+                  "yaw_gains": np.asarray(tuned.yaw_gains).tolist()},
         "paper": {"gains": np.asarray(paper.gains).tolist(),
-                  "eta_threshold": float(paper.eta_threshold), "alpha": float(paper.alpha)},
+                  "eta_threshold": float(paper.eta_threshold), "alpha": float(paper.alpha),
+                  "yaw_gains": np.asarray(paper.yaw_gains).tolist()},
+        "held_out_distribution": {"plant": args.plant, "one_wheel_prob": held_dist.one_wheel_prob,
+                                  "seed": args.seed + 1000, "samples": n_eval},
         "relaxation_gap": {"smooth_loss": smooth_at, "exact_loss": exact_at},
         "gradient_bias_check": bias, "held_out": held_out, "mjx": mjx_result,
         "monitor_exact_loss": monitor_losses, "first_batch_exact_loss": first_batch_losses,
@@ -307,6 +337,11 @@ def main(argv=None):
     hp, ht = held_out["paper"], held_out["tuned"]
     print(f"held-out survival: paper {hp['survival_rate']:.3f} {hp['survival_wilson95']}, "
           f"tuned {ht['survival_rate']:.3f} {ht['survival_wilson95']}")
+    if full_plant:
+        hy = held_out["tuned_paper_yaw_gains"]
+        print(f"  tuned yaw gains {summary['tuned']['yaw_gains']} vs the paper's "
+              f"{summary['paper']['yaw_gains']}; the tuned law with the paper's yaw gains: "
+              f"{hy['survival_rate']:.3f} {hy['survival_wilson95']}")
     print(f"exact loss on a monitor batch: {monitor_losses}")
     print(f"wrote {args.out}/frozen_controller.json, summary.json and figures")
 

@@ -20,9 +20,10 @@ BIAS_RTOL = 0.3  # pathwise (smooth) vs zeroth-order (exact) directional derivat
 def test_reparametrisation_holds_the_constraints(key):
     base = paper_controller("proposed")
     for k in jax.random.split(key, 20):
-        v = 5.0 * jax.random.normal(k, (11,))
+        v = 5.0 * jax.random.normal(k, (13,))
         c = tu.to_controller(tu.unflatten(v), base, tu.TUNABLE)
         assert bool(jnp.all(c.gains < 0)) and float(c.eta_threshold) > 0
+        assert bool(jnp.all(c.yaw_gains > 0)) and c.yaw_gains.shape == (2,)
         assert 0 < float(c.alpha) <= 1
         sw = c.switching
         assert 0 < float(sw.release_ratio) <= 1
@@ -32,6 +33,8 @@ def test_reparametrisation_holds_the_constraints(key):
     np.testing.assert_allclose(back.gains, base.gains, rtol=1e-12)
     assert float(back.eta_threshold) == pytest.approx(0.1)
     assert float(back.alpha) == pytest.approx(0.99)  # α = 1 enters as 0.99 (documented)
+    yaw = tu.to_controller(tu.from_controller(base), base, ("yaw_gains",)).yaw_gains
+    np.testing.assert_allclose(yaw, base.yaw_gains, rtol=1e-12)
 
 
 def test_untuned_fields_keep_the_base_and_get_zero_gradient():
