@@ -72,6 +72,8 @@ from twipjax.scenarios import stack  # noqa: E402
 
 SCHEMA = "twipjax.monte_carlo"
 LANES = 32
+FULL_ONE_WHEEL_PROB = 0.5
+"""--plant full: the share of samples whose ice lies under one wheel, unless one_wheel_prob is set."""
 
 
 def parse_args(argv):
@@ -88,7 +90,8 @@ def parse_args(argv):
                     help="analytic twipjax models, or MuJoCo MJX (slow on CPU)")
     ap.add_argument("--plant", default=None, choices=("longitudinal", "full"),
                     help="analytic plant; default: longitudinal, or full when ice may lie under "
-                         "one wheel")
+                         "one wheel. --plant full puts the ice under one wheel in half the samples "
+                         "(one_wheel_prob 0.5) unless one_wheel_prob is set")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--chunk-size", type=int, default=4096,
                     help="most samples per jit call; the chunk is min(--chunk-size, --samples) "
@@ -121,6 +124,8 @@ def resolve(args):
             overrides[name.strip()] = json.loads(value)
         except (json.JSONDecodeError, RecursionError) as e:
             raise ValueError(f"--set {item[:60]!r}: value is not JSON ({str(e)[:80]})") from None
+    if args.plant == "full" and "one_wheel_prob" not in overrides:
+        overrides["one_wheel_prob"] = FULL_ONE_WHEEL_PROB  # the full plant's own scenario
     dist = mc.distributions_from_dict(overrides)
     names = [c.strip() for c in args.controllers.split(",") if c.strip()]
     for n in names:
