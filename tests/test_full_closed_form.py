@@ -22,11 +22,11 @@ MODES = {"exact": EXACT_CONTACT, "smooth 0.005": ContactSmoothing(friction=0.005
 def test_closed_form_mass_matrix_and_bias_equal_autodiff(key):
     q = jax.random.normal(key, (16, 7)) * jnp.array([3, 3, 0.2, 3, 1.2, 5, 5])
     qd = jax.random.normal(jax.random.fold_in(key, 1), (16, 7)) * 2.0
-    m = jax.vmap(lambda q: full.mass_matrix(q, P))(q)
-    np.testing.assert_allclose(m, jax.vmap(lambda q: ref.mass_matrix(q, P))(q), atol=MATRIX_TOL)
-    c = jax.vmap(lambda q, v: full.bias_forces(q, v, P))(q, qd)
-    np.testing.assert_allclose(c, jax.vmap(lambda q, v: ref.bias_forces(q, v, P))(q, qd),
-                               atol=MATRIX_TOL)
+    both = jax.jit(jax.vmap(lambda q, v: (full.mass_matrix(q, P), ref.mass_matrix(q, P),
+                                          full.bias_forces(q, v, P), ref.bias_forces(q, v, P))))
+    m, m_ref, c, c_ref = both(q, qd)
+    np.testing.assert_allclose(m, m_ref, atol=MATRIX_TOL)
+    np.testing.assert_allclose(c, c_ref, atol=MATRIX_TOL)
     # the heading-frame blocks the Schur solve relies on: {f, z, θ}, {l, ψ}, wheels
     mh = np.asarray(full.heading_mass_matrix(0.4, P))
     blocks = np.zeros((7, 7), bool)
@@ -90,16 +90,19 @@ def case_states():
 @pytest.mark.parametrize("mode", list(MODES))
 def test_one_step_agrees_with_the_converged_oracle(case_states, mode):
     smoothing = MODES[mode]
-    new = jax.jit(jax.vmap(lambda s, t, surf: full.step_with_contact(s, t, P, surf, smoothing),
-                           in_axes=(0, 0, None)))
+    # every case's states in one batch, each with its own surface: one compile per model
+    states, taus, surfaces = (jax.tree.map(lambda *x: jnp.concatenate(x), *parts) for parts in (
+        [c[1] for c in case_states], [c[2] for c in case_states],
+        [jax.tree.map(lambda x, n=c[2].shape[0]: jnp.broadcast_to(x, (n,) + jnp.shape(x)), c[3])
+         for c in case_states]))
+    new = jax.jit(jax.vmap(lambda s, t, surf: full.step_with_contact(s, t, P, surf, smoothing)))
     old = jax.jit(jax.vmap(lambda s, t, surf: ref.step_with_contact(
-        s, t, P, surf, smoothing, sweeps=ORACLE_SWEEPS), in_axes=(0, 0, None)))
-    for name, states, taus, surface in case_states:
-        (a, ia), (b, ib) = new(states, taus, surface), old(states, taus, surface)
-        np.testing.assert_allclose(a.qd, b.qd, atol=ORACLE_TOL, rtol=0, err_msg=name)
-        np.testing.assert_allclose(a.q, b.q, atol=ORACLE_TOL * 1e-3, rtol=0, err_msg=name)
-        np.testing.assert_allclose(ia.normal_force * 1e-3, ib.normal_force * 1e-3,
-                                   atol=ORACLE_TOL, err_msg=name)  # impulses, N·s
+        s, t, P, surf, smoothing, sweeps=ORACLE_SWEEPS)))
+    (a, ia), (b, ib) = new(states, taus, surfaces), old(states, taus, surfaces)
+    np.testing.assert_allclose(a.qd, b.qd, atol=ORACLE_TOL, rtol=0)
+    np.testing.assert_allclose(a.q, b.q, atol=ORACLE_TOL * 1e-3, rtol=0)
+    np.testing.assert_allclose(ia.normal_force * 1e-3, ib.normal_force * 1e-3,
+                               atol=ORACLE_TOL)  # impulses, N·s
 
 
 def test_smooth_law_converges_to_the_exact_one(case_states):
@@ -111,7 +114,7 @@ def test_smooth_law_converges_to_the_exact_one(case_states):
             states, taus).qd
 
     exact = qd(0.0)  # a traced zero temperature: the Newton steps stay at the exact solution
-    np.testing.assert_allclose(exact, jax.vmap(lambda s, t: full.step(s, t, P, surface))(
+    np.testing.assert_allclose(exact, jax.jit(jax.vmap(lambda s, t: full.step(s, t, P, surface)))(
         states, taus).qd, rtol=0, atol=1e-12)
     errors = [float(jnp.max(jnp.abs(qd(temp) - exact))) for temp in (1e-2, 1e-3, 1e-4)]
     assert errors[0] > errors[1] > errors[2] and errors[2] < 1e-3, errors
