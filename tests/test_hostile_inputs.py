@@ -6,8 +6,8 @@ documented plausible range, or raises ``ValueError`` naming the field; nothing e
 
 Runtime: generated measurement sequences (NaN, ±inf, ±1e308, denormals, −0.0, encoder wraps and
 jumps, the pitch at the fall angle) go through the Python ``FrozenController`` and the compiled
-C header side by side. Both return finite torques within the limit, agree to 1e-9 and fault at
-the same period with the same code.
+C header side by side. Both return finite torques within the limit, agree to 1e-12 (the issue
+asks 1e-9; measured: bit for bit) and fault at the same period with the same code.
 
 The number of generated cases is set by the hypothesis profile (``tests/conftest.py``): ``ci``
 (the default, derandomised, over 10 000 cases in this file) or ``nightly``
@@ -419,7 +419,7 @@ def test_python_and_c_runtimes_agree_on_hostile_sequences(runtimes, name, case):
         for py, c in ((tl, cl), (tr, cr)):
             assert math.isfinite(py) and math.isfinite(c)
             assert abs(py) <= limit and abs(c) <= limit
-            assert abs(py - c) <= 1e-9, (k, py, c)
+            assert abs(py - c) <= 1e-12, (k, py, c)  # measured: bit for bit
         if code:
             assert (tl, tr) == (0.0, 0.0)
 

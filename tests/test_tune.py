@@ -121,7 +121,7 @@ def test_remat_gives_the_same_loss_and_gradient():
     plain = jax.jit(jax.value_and_grad(lambda u: loss(u, False)))(u)
     remat = jax.jit(jax.value_and_grad(lambda u: loss(u, True)))(u)
     np.testing.assert_allclose(remat[0], plain[0], rtol=1e-12)
-    np.testing.assert_allclose(tu.flatten(remat[1]), tu.flatten(plain[1]), rtol=1e-9, atol=1e-14)
+    np.testing.assert_allclose(tu.flatten(remat[1]), tu.flatten(plain[1]), rtol=3e-12, atol=1e-14)
     assert np.any(tu.flatten(plain[1]) != 0)
 
 
