@@ -40,14 +40,20 @@ def c_compiler():
     return cc
 
 
-def compile_controller(config, directory):
-    """Build the harness for ``config`` in ``directory`` (strict C99 warnings as errors)."""
+def compile_harness(directory, header: str, main: str = HARNESS):
+    """Compile ``main`` against the header text ``header`` in ``directory`` (strict C99, warnings
+    as errors); returns the binary's path."""
     directory.mkdir(parents=True, exist_ok=True)
-    (directory / "twip_controller.h").write_text(c_header(config))
-    (directory / "main.c").write_text(HARNESS)
+    (directory / "twip_controller.h").write_text(header)
+    (directory / "main.c").write_text(main)
     subprocess.run([c_compiler(), "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic",
                     str(directory / "main.c"), "-lm", "-o", str(directory / "run")], check=True)
     return directory / "run"
+
+
+def compile_controller(config, directory):
+    """Build the harness for ``config`` in ``directory``."""
+    return compile_harness(directory, c_header(config))
 
 
 def run_binary(binary, inputs, rates):

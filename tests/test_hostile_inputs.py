@@ -24,7 +24,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from c_harness import c_compiler
+from c_harness import compile_harness
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -326,12 +326,8 @@ class CRuntime:
     """One compiled header, kept running: a reset line, then one line per step."""
 
     def __init__(self, config, directory: Path):
-        directory.mkdir(parents=True, exist_ok=True)
-        (directory / "twip_controller.h").write_text(c_header(config))
-        (directory / "main.c").write_text(PERSISTENT_HARNESS)
-        subprocess.run([c_compiler(), "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic",
-                        str(directory / "main.c"), "-lm", "-o", str(directory / "run")], check=True)
-        self.proc = subprocess.Popen([str(directory / "run")], stdin=subprocess.PIPE,
+        binary = compile_harness(directory, c_header(config), PERSISTENT_HARNESS)
+        self.proc = subprocess.Popen([str(binary)], stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE, text=True, bufsize=1)
 
     def run(self, rates, rows):

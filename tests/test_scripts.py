@@ -1,7 +1,6 @@
 """Scripts no other test runs: linear_analysis.py, freeze_paper.py and export_c.py, in process."""
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -63,11 +62,8 @@ def test_freeze_then_export_gives_a_header_that_matches_the_runtime(tmp_path):
     inputs[:, 5] = 0.01 * rng.standard_normal(200)
     inputs[:, 8] = -9.81
     inputs[:, 9] = inputs[:, 10] = rng.uniform(-2, 2, 200)
-    build = tmp_path / "c"  # compile the script's own header
-    (build / "main.c").write_text(c_harness.HARNESS)
-    subprocess.run([c_harness.c_compiler(), "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror",
-                    "-pedantic", str(build / "main.c"), "-lm", "-o", str(build / "run")], check=True)
-    c_torques, faults = c_harness.run_binary(build / "run", inputs, (0.0, 0.0))
+    binary = c_harness.compile_harness(tmp_path / "build", header)  # the script's own header
+    c_torques, faults = c_harness.run_binary(binary, inputs, (0.0, 0.0))
     py = np.array([ctrl.step(*row) for row in inputs])
     assert not faults.any() and np.abs(py).max() > 0.1
     np.testing.assert_allclose(c_torques, py, rtol=0, atol=1e-12)

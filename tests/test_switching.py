@@ -139,16 +139,10 @@ int main(void) {
                                    err_msg=name)
         python[name] = frozen.config, inputs, np.asarray(got), np.asarray(gates)
     # after the Python checks: no compiler is a reported skip (with TWIPJAX_REQUIRE_CC=1, a failure)
-    cc = c_harness.c_compiler()
     for name, (config, inputs, got, gates) in python.items():
-        d = tmp_path / name
-        d.mkdir()
-        (d / "twip_controller.h").write_text(c_header(config))
-        (d / "main.c").write_text(harness)
-        subprocess.run([cc, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic",
-                        str(d / "main.c"), "-lm", "-o", str(d / "run")], check=True)
+        binary = c_harness.compile_harness(tmp_path / name, c_header(config), harness)
         text = "\n".join(" ".join(repr(float(v)) for v in row) for row in inputs)
-        out = np.loadtxt(subprocess.run([str(d / "run")], input=text, capture_output=True,
+        out = np.loadtxt(subprocess.run([str(binary)], input=text, capture_output=True,
                                         text=True, check=True).stdout.splitlines())
         np.testing.assert_allclose(out[:, :2], got, rtol=1e-12, atol=1e-13, err_msg=name)
         np.testing.assert_allclose(out[:, 2], gates, atol=1e-12, err_msg=name)
