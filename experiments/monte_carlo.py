@@ -72,8 +72,6 @@ from twipjax.scenarios import stack  # noqa: E402
 
 SCHEMA = "twipjax.monte_carlo"
 LANES = 32
-FULL_ONE_WHEEL_PROB = 0.5
-"""--plant full: the share of samples whose ice lies under one wheel, unless one_wheel_prob is set."""
 
 
 def parse_args(argv):
@@ -125,7 +123,7 @@ def resolve(args):
         except (json.JSONDecodeError, RecursionError) as e:
             raise ValueError(f"--set {item[:60]!r}: value is not JSON ({str(e)[:80]})") from None
     if args.plant == "full" and "one_wheel_prob" not in overrides:
-        overrides["one_wheel_prob"] = FULL_ONE_WHEEL_PROB  # the full plant's own scenario
+        overrides["one_wheel_prob"] = mc.FULL_PLANT_ONE_WHEEL_PROB  # the full plant's own scenario
     dist = mc.distributions_from_dict(overrides)
     names = [c.strip() for c in args.controllers.split(",") if c.strip()]
     for n in names:

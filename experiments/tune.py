@@ -46,7 +46,6 @@ from twipjax.scenarios import stack  # noqa: E402
 
 CHECKPOINT_SCHEMA = "twipjax.tune_checkpoint"
 DT = 1e-3
-FULL_ONE_WHEEL_PROB = 0.5  # --plant full: share of training examples with ice under one wheel
 FULL_YAW_RATE_REF = (-1.0, 1.0)  # rad/s, --plant full: yaw-rate references (from t_step on)
 
 
@@ -104,7 +103,7 @@ def main(argv=None):
     fields = tu.FULL_FIELDS if full_plant else tu.PAPER_FIELDS
     yaw_range = FULL_YAW_RATE_REF if full_plant else (0.0, 0.0)
     if full_plant:
-        dist = dist._replace(one_wheel_prob=FULL_ONE_WHEEL_PROB)
+        dist = dist._replace(one_wheel_prob=mc.FULL_PLANT_ONE_WHEEL_PROB)
     keep = 1.0 if args.estimator_gradients == "on" else 0.0
     base = f32(paper_controller("proposed", model=robot, estimator_gradients=keep))
     u0 = f32(tu.from_controller(paper_controller("proposed", model=robot)))

@@ -20,7 +20,7 @@ def resolved(*extra):
 
 def test_full_plant_puts_ice_under_one_wheel_by_default():
     config, dist = resolved("--plant", "full")
-    assert config["plant"] == "full" and dist.one_wheel_prob == script.FULL_ONE_WHEEL_PROB == 0.5
+    assert config["plant"] == "full" and dist.one_wheel_prob == script.mc.FULL_PLANT_ONE_WHEEL_PROB == 0.5
     assert config["distributions"]["one_wheel_prob"] == 0.5  # recorded in the configuration
     config, dist = resolved("--plant", "full", "--set", "one_wheel_prob=0")
     assert dist.one_wheel_prob == 0.0  # an explicit setting wins

@@ -64,9 +64,13 @@ from twipjax.control.controller import ControllerParams, Reference
 from twipjax.dynamics import full, longitudinal
 from twipjax.dynamics.params import RobotParams
 from twipjax.dynamics.sensors import MAX_DELAY, SensorConfig, realistic_sensors
+from twipjax.jsonio import finite_float
 from twipjax.scenarios import ACROSS, PROFILES, one_patch_surface
 
 PLANTS = ("longitudinal", "full", "mjx")
+FULL_PLANT_ONE_WHEEL_PROB = 0.5
+"""The studies' share of samples with the ice under one wheel on the full plant (``--plant full``
+in ``monte_carlo.py`` and ``tune.py``), unless ``one_wheel_prob`` is set."""
 SCENARIOS = ("random", "acceleration", "deceleration", "solo_wheel")
 
 
@@ -136,17 +140,10 @@ def distributions_from_dict(overrides: dict, base: Distributions | None = None) 
                          f"(known: {', '.join(Distributions._fields)})")
 
     def number(name, raw):
-        if isinstance(raw, bool) or not isinstance(raw, (int, float)):
-            raise ValueError(f"distribution field {name!r}: expected a number, got "
-                             f"{type(raw).__name__}")
         try:
-            value = float(raw)
-        except OverflowError:
-            raise ValueError(f"distribution field {name!r}: {str(raw)[:20]}... is beyond the "
-                             "double range") from None
-        if not math.isfinite(value):
-            raise ValueError(f"distribution field {name!r}: must be finite, got {value}")
-        return value
+            return finite_float(raw, name)
+        except ValueError as e:  # "field 'name': ..." -> "distribution field 'name': ..."
+            raise ValueError(f"distribution {e}") from None
 
     values = base._asdict()
     for name, raw in overrides.items():
