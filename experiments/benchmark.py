@@ -343,6 +343,17 @@ int main(void){ twip_state s; twip_inputs in = {0}; twip_outputs o; double acc =
     return {"python_us_per_step": python_us, "c_ns_per_step": c_ns, "c_compiler": cc}
 
 
+def _finite(obj):
+    """``obj`` with every non-finite float replaced by None (recursively)."""
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--out", type=Path, required=True)
@@ -449,7 +460,8 @@ def main(argv=None):
         results["roofline"] = {"fp32_peak_flops": peaks[0], "bandwidth_bytes_per_s": peaks[1],
                                "rows": roof}
     args.out.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(args.out / "benchmark.json", results)
+    # JSON has no NaN: the unrolled rows' flops (and a failed cost analysis) are written as null
+    atomic_write_json(args.out / "benchmark.json", _finite(results))
     print(f"ratios: {results['ratios']}")
     print(f"wrote {args.out}/benchmark.json")
 
