@@ -34,7 +34,6 @@ MUS = tuple(np.round(np.arange(0.02, 0.31, 0.02), 3))
 def survival_vs_mu(args, robot, tuned, raw):
     """Fell/upright on the paper's layouts for μ_k in MUS (μ_s = 2 μ_k), full model, exact."""
     from twipjax.optimize import reproduce
-    from twipjax.optimize.outcomes import outcome
 
     jax.config.update("jax_enable_x64", True)
     names = list(tuned)
@@ -43,11 +42,11 @@ def survival_vs_mu(args, robot, tuned, raw):
                           if np.asarray(x).dtype.kind == "f" else np.asarray(x),
                           tuned[n])._replace(model=robot) for n in names]
     out = {}
+    outcomes = jax.jit(lambda d, c: reproduce.grid_outcomes(robot, d, c))  # one compile for both
     for scenario in ("acceleration", "deceleration"):
         cases, data, ctrl = reproduce.ice_sweep(robot, scenario, ctrls, mus,
                                                 duration=4.0 if args.quick else 8.0)
-        o = jax.jit(lambda d, c: jax.vmap(outcome)(reproduce.simulate_grid(robot, d, c)))(data, ctrl)
-        fell = np.asarray(o.fell)
+        fell = np.asarray(outcomes(data, ctrl).fell)
         out[scenario] = {n: {str(mu): bool(fell[k]) for k, (mu, i) in enumerate(cases) if i == j}
                          for j, n in enumerate(names)}
     jax.config.update("jax_enable_x64", False)

@@ -262,7 +262,6 @@ def main(argv=None):
     mjx_result = None
     if not quick:
         from twipjax.optimize import reproduce
-        from twipjax.optimize.outcomes import outcome
         from twipjax.scenarios import SCENARIOS, paper_scenario
 
         jax.config.update("jax_enable_x64", True)
@@ -278,8 +277,8 @@ def main(argv=None):
                 cases.append((name, label))
                 data.append(d)
                 cs.append(c._replace(model=r64))
-        o = jax.jit(lambda d, c: jax.vmap(outcome)(reproduce.simulate_grid(
-            r64, d, c, plant="mjx")))(stack(data), stack(cs))
+        o = jax.jit(lambda d, c: reproduce.grid_outcomes(r64, d, c, plant="mjx"))(stack(data),
+                                                                                   stack(cs))
         mjx_result = [{"scenario": s, "controller": c, "fell": bool(o.fell[i]),
                        "max_abs_pitch_deg": float(o.max_abs_pitch_deg[i])}
                       for i, (s, c) in enumerate(cases)]

@@ -26,6 +26,7 @@ import argparse
 import sys
 import time
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -41,7 +42,7 @@ from twipjax.control.controller import MODES, paper_controller  # noqa: E402
 from twipjax.jsonio import atomic_write_json, atomic_write_text  # noqa: E402
 from twipjax.optimize import adversary as adv  # noqa: E402
 from twipjax.optimize import reproduce  # noqa: E402
-from twipjax.optimize.outcomes import outcome  # noqa: E402
+from twipjax.scenarios import stack  # noqa: E402
 
 MU_GRID = tuple(np.round(np.arange(0.02, 0.41, 0.02), 3))
 ADVERSARY_SCENARIOS = ("acceleration", "deceleration")
@@ -83,11 +84,12 @@ def smallest_mu(names, robot, quick):
     grid = MU_GRID[::4] if quick else MU_GRID
     out = {}
     ctrls = [paper_controller(n, model=robot) for n in names]
+    # scenario and controller are data of the same shapes: one compile serves all three scenarios
+    outcomes = jax.jit(lambda d, c: reproduce.grid_outcomes(robot, d, c))
     for scenario in ("acceleration", "deceleration", "solo_wheel"):
         cases, data, ctrl = reproduce.ice_sweep(robot, scenario, ctrls, grid,
                                                 duration=4.0 if quick else 8.0)
-        o = jax.jit(lambda d, c: jax.vmap(outcome)(reproduce.simulate_grid(robot, d, c)))(data, ctrl)
-        fell = np.asarray(o.fell)
+        fell = np.asarray(outcomes(data, ctrl).fell)
         keys = [(mu, names[i]) for mu, i in cases]
         out[scenario] = {}
         for n in names:
@@ -104,21 +106,44 @@ def smallest_mu(names, robot, quick):
     return out
 
 
-def adversary_run(name, scenario, robot, box, args, steps_sim):
-    ctrl = f32(paper_controller(name, model=robot))
+class Evaluators(NamedTuple):
+    """One scenario's jitted programs; the controller is an argument (its mode is data), so the
+    three controllers share one compile of each."""
+
+    objective: Any  # (z (K, 3), controller) -> (smooth objective (K,), gradient (K, 3))
+    exact: Any  # (SurfaceParams of (K,), controller) -> sim.Summary, longitudinal, exact law
+
+
+def evaluators(scenario, robot, box, steps_sim):
     objective = jax.jit(jax.vmap(jax.value_and_grad(
-        lambda z: adv.fall_objective(z, box, scenario, ctrl, robot, steps_sim))))
-    exact = jax.jit(jax.vmap(lambda p: adv.exact_summary(p, box, scenario, ctrl, robot, steps_sim)))
+        lambda z, c: adv.fall_objective(z, box, scenario, c, robot, steps_sim)), in_axes=(0, None)))
+    exact = jax.jit(jax.vmap(lambda p, c: adv.exact_summary(p, box, scenario, c, robot, steps_sim),
+                             in_axes=(0, None)))
+    return Evaluators(objective, exact)
+
+
+def adversary_run(name, ev: Evaluators, robot, box, args):
+    ctrl = f32(paper_controller(name, model=robot))
+    budget = args.starts * args.steps
+
+    def exact(params):  # in chunks of ``budget`` rollouts: one compiled shape
+        n = params.mu_k.shape[0]
+        pad = -n % budget
+        padded = jax.tree.map(lambda a: jnp.concatenate([a, jnp.broadcast_to(a[-1:], (pad,))]), params)
+        chunks = [jax.tree.map(lambda a, i=i: a[i:i + budget], padded) for i in range(0, n + pad, budget)]
+        out = [jax.tree.map(np.asarray, ev.exact(c, ctrl)) for c in chunks]
+        return jax.tree.map(lambda *a: np.concatenate(a)[:n], *out)
+
     key = jax.random.PRNGKey(args.seed)
     z = jax.random.normal(key, (args.starts, 3))
     opt = optax.adam(args.lr)
     state = opt.init(z)
-    objective(z)[0].block_until_ready()  # compile
-    exact(jax.vmap(lambda zz: adv.to_params(zz, box))(z)).fell.block_until_ready()
+    ev.objective(z, ctrl)[0].block_until_ready()  # compile (once per scenario)
+    exact(jax.vmap(lambda zz: adv.to_params(zz, box))(z))
     visited, values = [], []
     t0 = time.time()
     for _ in range(args.steps):
-        v, g = objective(z)
+        v, g = ev.objective(z, ctrl)
         g = jnp.where(jnp.isfinite(g), g, 0.0)
         visited.append(z)
         values.append(np.asarray(v))
@@ -129,14 +154,15 @@ def adversary_run(name, scenario, robot, box, args, steps_sim):
     zs = jnp.concatenate(visited)
     params = jax.vmap(lambda zz: adv.to_params(zz, box))(zs)
     t0 = time.time()
-    o = jax.tree.map(np.asarray, exact(params))
+    o = exact(params)
     t_exact = time.time() - t0
     per_rollout = t_exact / len(zs)
-    budget = len(zs)
     same_wall = max(budget, int(t_grad / per_rollout))
+    # the first ``budget`` keys are the same for any count (threefry split is prefix-stable), so
+    # the same-rollouts baseline does not depend on the machine's speed
     keys = jax.random.split(jax.random.PRNGKey(args.seed + 99), same_wall)
     rand_params = jax.vmap(lambda k: adv.sample_box(k, box))(keys)
-    r = jax.tree.map(np.asarray, exact(rand_params))
+    r = exact(rand_params)
     p = jax.tree.map(np.asarray, params)
     falls = np.nonzero(o.fell)[0]
     worst = []
@@ -166,15 +192,23 @@ def adversary_run(name, scenario, robot, box, args, steps_sim):
     }
 
 
-def recheck_full(worst, name, scenario, robot, box):
-    """Exact full-model outcome of the worst layouts (float64)."""
+def recheck_full(worsts, names, scenario, robot, box):
+    """Exact full-model outcome (float64) of every controller's worst layouts, in one vmapped
+    compile per scenario: ``worsts[i]`` are controller ``names[i]``'s, padded to three."""
     jax.config.update("jax_enable_x64", True)
-    ctrl = paper_controller(name, model=robot)
-    for w in worst:
-        p = adv.SurfaceParams(jnp.asarray(w["patch_start_m"]), jnp.asarray(w["patch_length_m"]),
-                              jnp.asarray(w["mu_k"]))
-        s = jax.jit(lambda p: adv.exact_summary(p, box, scenario, ctrl, robot, 8000, plant="full"))(p)
-        w["fell_full_model"] = bool(s.fell)
+    layouts, ctrls = [], []
+    for name, worst in zip(names, worsts):
+        c = paper_controller(name, model=robot)
+        for w in (worst + worst[-1:] * 3)[:3]:
+            layouts.append(adv.SurfaceParams(np.float64(w["patch_start_m"]), np.float64(w["patch_length_m"]),
+                                             np.float64(w["mu_k"])))
+            ctrls.append(c)
+    p, c = stack(layouts), stack(ctrls)
+    fell = np.asarray(jax.jit(jax.vmap(lambda p, c: adv.exact_summary(
+        p, box, scenario, c, robot, 8000, plant="full")))(p, c).fell)
+    for i, worst in enumerate(worsts):
+        for j, w in enumerate(worst):
+            w["fell_full_model"] = bool(fell[3 * i + j])
     jax.config.update("jax_enable_x64", False)
 
 
@@ -186,10 +220,11 @@ def main(argv=None):
     table = smallest_mu(args.names, robot, args.quick)
     attacks = {}
     for scenario in ADVERSARY_SCENARIOS:
+        ev = evaluators(scenario, robot, args.box, steps_sim)
         for name in tqdm(args.names, desc=f"adversary {scenario}", unit="controller"):
-            res = adversary_run(name, scenario, robot, args.box, args, steps_sim)
-            recheck_full(res["adversary"]["worst"], name, scenario, robot, args.box)
-            attacks.setdefault(scenario, {})[name] = res
+            attacks.setdefault(scenario, {})[name] = adversary_run(name, ev, robot, args.box, args)
+        recheck_full([attacks[scenario][n]["adversary"]["worst"] for n in args.names], args.names,
+                     scenario, robot, args.box)
     result = {"schema": "twipjax.worst_case", "version": 1,
               "config": {"controllers": args.names, "starts": args.starts, "steps": args.steps,
                          "lr": args.lr, "box": args.box._asdict(), "seed": args.seed,

@@ -14,6 +14,7 @@ from twipjax.control.controller import MODES, paper_controller
 from twipjax.dynamics.params import RobotParams
 from twipjax.dynamics.sensors import IDEAL_SENSORS, SensorConfig
 from twipjax.dynamics.surface import ICE
+from twipjax.optimize.outcomes import Outcome, outcome
 from twipjax.scenarios import SCENARIOS, paper_scenario, reference_at, stack
 
 CONTROLLERS = tuple(MODES)
@@ -59,6 +60,13 @@ def simulate_grid(robot: RobotParams, data, ctrl, sensors: SensorConfig = IDEAL_
         return sim.simulate(plant, d.initial_state, d.reference, robot, d.surface, c, sensors, key)
 
     return jax.vmap(one)(data, ctrl)
+
+
+def grid_outcomes(robot: RobotParams, data, ctrl, plant="full") -> Outcome:
+    """:class:`~twipjax.optimize.outcomes.Outcome` of every cell of :func:`simulate_grid` (ideal
+    sensors). The scenario and the controller (its ``mode`` too) are data, so one ``jit`` of this
+    serves every scenario and controller of the same shapes."""
+    return jax.vmap(outcome)(simulate_grid(robot, data, ctrl, plant=plant))
 
 
 def simulate_grid_trials(robot: RobotParams, data, ctrl, trials: int, sensors: SensorConfig,
