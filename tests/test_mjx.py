@@ -171,8 +171,7 @@ def test_mjx_gradient_through_a_rollout_matches_finite_differences():
 
     value_and_grad = jax.jit(jax.value_and_grad(loss))
     value, g = value_and_grad(1.0)
-    f = jax.jit(loss)
-    h = 1e-4
-    fd = (f(1.0 + h) - f(1.0 - h)) / (2 * h)
+    h = 1e-4  # the central difference reads the same compiled program's value (one compile)
+    fd = (value_and_grad(1.0 + h)[0] - value_and_grad(1.0 - h)[0]) / (2 * h)
     assert math.isfinite(float(g)) and abs(float(g)) > 1e-6
     assert float(g) == pytest.approx(float(fd), rel=3e-8), (float(g), float(fd))  # measured 2.7e-9
