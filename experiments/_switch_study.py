@@ -35,6 +35,7 @@ from twipjax.control.controller import (  # noqa: E402
     params_from_frozen,
 )
 from twipjax.control.frozen import FrozenController, config_from_params  # noqa: E402
+from twipjax.dynamics.surface import FLOOR  # noqa: E402
 from twipjax.jsonio import atomic_write_json, read_json  # noqa: E402
 from twipjax.optimize import monte_carlo as mc  # noqa: E402
 from twipjax.optimize import switching as swm  # noqa: E402
@@ -282,7 +283,7 @@ def plot_traces(path, traj, names, info, title):
     for a in ax:
         a.grid(alpha=0.3)
         a.legend(fontsize=7, ncol=3)
-    on_ice = traj.mu_k[0].min(axis=1) < 0.3
+    on_ice = traj.mu_k[0].min(axis=1) < FLOOR[1]  # a wheel on less than the floor's μ_k
     for a in (ax[0], ax[2]):
         a.fill_between(t, 0, 1, where=on_ice, color="tab:cyan", alpha=0.12,
                        transform=a.get_xaxis_transform())

@@ -46,7 +46,7 @@ def test_same_seed_same_samples_whatever_the_chunk_size():
     dist = mc.distributions_from_dict({})
     run = jax.jit(lambda idx: mc.run_chunk(idx, 7, dist, P, CTRLS, duration=1.0))
     p_all, o_all = run(jnp.arange(48))
-    parts = [run(jnp.arange(a, b)) for a, b in ((0, 16), (16, 48))]
+    parts = [run(jnp.arange(a, a + 16)) for a in (0, 16, 32)]  # one more compiled shape, not two
     for field in o_all._fields:
         joined = np.concatenate([np.asarray(getattr(o, field)) for _, o in parts])
         np.testing.assert_array_equal(joined, np.asarray(getattr(o_all, field)), err_msg=field)
