@@ -29,16 +29,7 @@ if os.environ.get("TWIPJAX_TEST_JAX_CACHE", "1") != "0" and "JAX_COMPILATION_CAC
 
     _cache = tempfile.mkdtemp(prefix="twipjax-test-jax-cache-")
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
-    # every program, however small or quick to compile: the scripts the tests launch recompile
-    # the same small programs in every process otherwise
-    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
-    os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
-if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-    jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs",
-                      float(os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")))
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes",
-                      int(os.environ.get("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")))
+    jax.config.update("jax_compilation_cache_dir", _cache)
 
 
 @pytest.fixture

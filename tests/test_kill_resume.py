@@ -36,9 +36,7 @@ TUNE_ARGS = ["--quick", "--steps", "4", "--batch", "2", "--stop-after", "4", "--
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
-    # the run's shared compilation cache (tests/conftest.py) when there is one: the same programs
-    # as the other tests' runs of these scripts
-    cache = os.environ.get("JAX_COMPILATION_CACHE_DIR") or tmp_path_factory.mktemp("jax_cache")
+    cache = tmp_path_factory.mktemp("jax_cache")
     return {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache),
             "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
             "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0", "PYTHONUNBUFFERED": "1"}

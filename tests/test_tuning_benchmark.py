@@ -32,9 +32,7 @@ def _run(out, env):
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory):
     out = tmp_path_factory.mktemp("tuning_bench")
-    # the run's shared compilation cache (tests/conftest.py) when there is one: the same programs
-    # as the other tests' runs of these scripts
-    cache = os.environ.get("JAX_COMPILATION_CACHE_DIR") or tmp_path_factory.mktemp("jax_cache")
+    cache = tmp_path_factory.mktemp("jax_cache")
     env = {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache),
            "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
            "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0"}
