@@ -523,12 +523,12 @@ def test_worst_case_tables_match_results_json():
         assert (fell == "falls") == w["fell_longitudinal"] and (full == "falls") == w["fell_full_model"]
     text = section(BEYOND)
     text = text[text.index("**Worst-case surfaces**"):]
-    (wall,) = quoted(text, r"command above, {N} s on the loaded CPU")
+    (wall,) = quoted(text, r"command above, {N} s on the 2-core AMD EPYC")
     assert matches(doc["wall_time_s"], wall)
     pid = [adv[s]["pid"] for s in ("acceleration", "deceleration")]
-    ours, theirs = quoted(text, r"per rollout it found {N} pid\s+fall in each scenario against "
-                                r"random search's {N}")
-    assert all(r["adversary"]["falls"] == int(ours) for r in pid)
+    acc, dec, theirs = quoted(text, r"per rollout it found {N} pid\s+falls \(acceleration\) and {N} "
+                                    r"\(deceleration\) against random search's {N} in each")
+    assert [r["adversary"]["falls"] for r in pid] == [int(acc), int(dec)]
     assert all(r["random_same_rollouts"]["falls"] == int(theirs) for r in pid)
     lo, hi = quoted(text, r"took the wall time of {N}–{N} exact rollouts")
     ratios = [r["random_same_wall_time"]["rollouts"] / r["adversary"]["rollouts"]
