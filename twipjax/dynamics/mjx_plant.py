@@ -106,18 +106,15 @@ def _resting_penetration(m) -> float:
     return float(m.geom_size[WHEEL_CONTACTS[0], 0] - d.qpos[2])
 
 
+@functools.partial(jax.jit, static_argnames="options")
 def model_for(robot: RobotParams, surface: Surface, options: MjxOptions = DEFAULT_OPTIONS):
     """The base MJX model with this robot and this surface written into its arrays (and the
     constants derived from the robot recomputed, :func:`derived_constants`).
 
-    Pure and traceable (vmap it over robots or surfaces). Called outside a trace it runs as one
-    compiled program: op by op, MJX's kinematics and mass matrix cost ~17 s of dispatch on a CPU.
+    Pure and traceable (vmap it over robots or surfaces). Jitted, so that called outside a trace
+    it runs as one compiled program: op by op, MJX's kinematics and mass matrix cost ~17 s of
+    dispatch on a CPU.
     """
-    return _model_for(robot, surface, options)
-
-
-@functools.partial(jax.jit, static_argnames="options")
-def _model_for(robot: RobotParams, surface: Surface, options: MjxOptions):
     _, mx, _ = base_model(options)
     plate_pos, plate_size, plate_mu, pf_pos, pf_size, floor_mu = terrain_geoms(
         surface, options.friction_blend)
@@ -220,22 +217,18 @@ def _quat(pitch, yaw):
     return jnp.stack([cy * cp, -sy * sp, cy * sp, sy * cp])
 
 
+@functools.partial(jax.jit, static_argnames="options")
 def rolling_state(robot: RobotParams, x=0.0, y=0.0, yaw=0.0, pitch=0.0, v=0.0, pitch_rate=0.0,
                   yaw_rate=0.0, ground=0.0, surface: Surface | None = None,
                   options: MjxOptions = DEFAULT_OPTIONS):
     """An ``mjx.Data`` resting on ground of height ``ground`` and rolling without slip at ``v``.
 
-    Pure and traceable; outside a trace it runs as one compiled program (an op-by-op
-    ``mjx.forward`` costs ~35 s of dispatch on a CPU)."""
-    surface = make_surface() if surface is None else surface
-    return _rolling_state(robot, x, y, yaw, pitch, v, pitch_rate, yaw_rate, ground, surface, options)
-
-
-@functools.partial(jax.jit, static_argnames="options")
-def _rolling_state(robot, x, y, yaw, pitch, v, pitch_rate, yaw_rate, ground, surface, options):
+    Pure and traceable; jitted, so that outside a trace it runs as one compiled program (an
+    op-by-op ``mjx.forward`` costs ~35 s of dispatch on a CPU)."""
     from mujoco import mjx
 
-    mx = _model_for(robot, surface, options)
+    surface = make_surface() if surface is None else surface
+    mx = model_for(robot, surface, options)
     sink = base_model(options)[2]
     half = 0.5 * robot.track
     z = jnp.zeros(())
