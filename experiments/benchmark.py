@@ -17,6 +17,7 @@ cost analysis of the compiled closed loop.
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import platform
 import shutil
@@ -158,27 +159,37 @@ def bench_closed_loop(plant, batches, steps, repeats, unroll=1):
     return rows
 
 
-def bench_gradient(batch, steps, repeats, remat=False, plant="longitudinal"):
-    """Forward and ``value_and_grad`` of the smooth tuning loss (T = 0.05, friction 0.01) on
-    ``plant``; the full plant also differentiates the yaw gains (``tuning.FULL_FIELDS``)."""
+@functools.lru_cache(maxsize=None)
+def tuning_loss_programs(plant="longitudinal", steps=1000, remat=False, seed=0):
+    """``(forward, value_and_grad)``, jitted, of the smooth tuning loss of the paper's proposed
+    controller on ``plant`` over a ``steps``-period compiled horizon, as functions of
+    ``(u, indices, horizon, temperature, friction_temperature)`` (all traced).
+
+    One pair per (plant, steps, remat, Monte-Carlo seed), shared by :func:`bench_gradient` and
+    :func:`bench_tuning`, so a program they both run (``--quick``) is compiled once."""
     robot = paper_robot()
     ft = jnp.result_type(float)
     base = jax.tree.map(lambda x: jnp.asarray(x) if np.asarray(x).dtype.kind in "iub"
                         else jnp.asarray(x, ft), paper_controller("proposed"))
-    u = jax.tree.map(lambda x: jnp.asarray(x, ft), tu.from_controller(paper_controller("proposed")))
-    dist = mc.Distributions()
-    idx = jnp.arange(batch)
-
     fields = tu.FULL_FIELDS if plant == "full" else tu.PAPER_FIELDS
 
-    def loss(u):
-        return tu.batch_loss(u, idx, base, 0, dist, robot, steps, steps, 0.05, 0.01, remat=remat,
-                             fields=fields, plant=plant)
+    def loss(u, idx, horizon, temperature, friction_temperature):
+        return tu.batch_loss(u, idx, base, seed, mc.Distributions(), robot, steps, horizon,
+                             temperature, friction_temperature, remat=remat, fields=fields,
+                             plant=plant)
 
-    fwd = jax.jit(loss)
-    grad = jax.jit(jax.value_and_grad(loss))
-    f_first, f_best = timed(fwd, u, repeats=repeats)
-    g_first, g_best = timed(grad, u, repeats=repeats)
+    return jax.jit(loss), jax.jit(jax.value_and_grad(loss))
+
+
+def bench_gradient(batch, steps, repeats, remat=False, plant="longitudinal"):
+    """Forward and ``value_and_grad`` of the smooth tuning loss (T = 0.05, friction 0.01) on
+    ``plant``; the full plant also differentiates the yaw gains (``tuning.FULL_FIELDS``)."""
+    ft = jnp.result_type(float)
+    u = jax.tree.map(lambda x: jnp.asarray(x, ft), tu.from_controller(paper_controller("proposed")))
+    idx = jnp.arange(batch)
+    fwd, grad = tuning_loss_programs(plant, steps, remat, 0)
+    f_first, f_best = timed(fwd, u, idx, steps, 0.05, 0.01, repeats=repeats)
+    g_first, g_best = timed(grad, u, idx, steps, 0.05, 0.01, repeats=repeats)
     env = batch * steps
     print(f"gradient ({plant}, batch {batch}, remat {remat}): forward {env / f_best:.3e}, value_and_grad "
           f"{env / g_best:.3e} env-steps/s (ratio {g_best / f_best:.2f})", flush=True)
@@ -211,18 +222,16 @@ def bench_tuning(quick, target_fraction, seed=0):
     base = cast(paper_controller("proposed"))
     u0 = cast(tu.from_controller(paper_controller("proposed")))
     dist = mc.Distributions()
-    batch, horizon = (2, 500) if quick else (16, 3000)
+    # quick: the shapes of the quick gradient benchmark, whose compiled value_and_grad it reuses
+    batch, horizon = (8, 200) if quick else (16, 3000)
     max_grad_steps = 4 if quick else 60
-    monitor_idx = jnp.arange(20_000, 20_000 + (2 if quick else 16))
+    monitor_idx = jnp.arange(20_000, 20_000 + (batch if quick else 16))
     fields = tu.PAPER_FIELDS
 
-    def smooth(u, idx, h, t, ft_):
-        return tu.batch_loss(u, idx, base, seed, dist, robot, horizon, h, t, ft_)
-
-    def exact(u, idx):
+    def exact(u, idx):  # T = 0 and friction 0 static: the exact limiter and contact law
         return tu.batch_loss(u, idx, base, seed, dist, robot, horizon, horizon, 0.0, 0.0)
 
-    vg = jax.jit(jax.value_and_grad(smooth))
+    vg = tuning_loss_programs("longitudinal", horizon, False, seed)[1]  # positional: one cache key
     ex = jax.jit(exact)
     idx0 = jnp.arange(batch)
     jax.block_until_ready(vg(u0, idx0, horizon, 0.1, 0.02))

@@ -54,7 +54,7 @@ def parse(argv):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--steps", type=int, default=None, help="optimiser steps (default 150; quick 6)")
-    ap.add_argument("--batch", type=int, default=None, help="examples per step (default 32; quick 4)")
+    ap.add_argument("--batch", type=int, default=None, help="examples per step (default 32; quick 2)")
     ap.add_argument("--robot", default=None)
     ap.add_argument("--init", default="paper", choices=("paper",))
     ap.add_argument("--seed", type=int, default=0)
@@ -79,7 +79,7 @@ def parse(argv):
     if args.check == COMMITTED / "tune" / "summary.json" and args.plant == "full":
         args.check = COMMITTED / "tune_full" / "summary.json"  # --plant full's committed run
     args.steps = args.steps or (6 if args.quick else 150)
-    args.batch = args.batch or (4 if args.quick else 32)
+    args.batch = args.batch or (2 if args.quick else 32)
     if args.steps <= 0 or args.batch <= 0 or args.checkpoint_every <= 0:
         ap.error("--steps, --batch and --checkpoint-every must be positive")
     return args
@@ -123,11 +123,9 @@ def main(argv=None):
     args.out.mkdir(parents=True, exist_ok=True)
     ckpt_path = args.out / "checkpoint.json"
 
-    def loss_fn(u, indices, horizon, temperature, friction_t, seed):
-        return tu.batch_loss(u, indices, base, seed, dist, robot, steps_sim, horizon, temperature,
-                             friction_t, fields=fields, plant=args.plant, yaw_rate_ref=yaw_range)
-
-    value_and_grad = jax.jit(jax.value_and_grad(loss_fn))
+    # One compiled gradient program serves training, the relaxation gap and the bias check; the
+    # exact loss is a second. Quick mode evaluates every fixed batch at the training batch size
+    # (check, monitor, landscape), so a quick run compiles each of them once.
     masked_value_and_grad = jax.jit(
         lambda u, idx, horizon, temperature, friction_t, seed: tu.batch_value_and_grad(
             u, idx, base, seed, dist, robot, steps_sim, horizon, temperature, friction_t,
@@ -137,6 +135,7 @@ def main(argv=None):
                                                             fields=fields, plant=args.plant,
                                                             yaw_rate_ref=yaw_range))
 
+    n_fixed = args.batch if quick else 16  # examples in each fixed evaluation batch
     u, opt_state, start, history = u0, optimizer.init(u0), 0, []
     if args.resume and ckpt_path.exists():
         try:
@@ -216,16 +215,16 @@ def main(argv=None):
     FrozenController.load(args.out / "frozen_controller.json")
 
     # Relaxation gap and gradient bias check (fixed batch) -------------------------------------
-    check_idx = jnp.arange(10_000, 10_000 + (2 if quick else 16))
+    check_idx = jnp.arange(10_000, 10_000 + n_fixed)
     t_end, f_end, _ = schedules(args.steps - 1, args.steps, steps_sim, quick)
-    smooth_at = float(jax.jit(loss_fn)(u, check_idx, steps_sim, t_end, f_end, args.seed))
+    smooth_at = float(masked_value_and_grad(u, check_idx, steps_sim, t_end, f_end, args.seed)[0])
     exact_at = float(exact_loss(u, check_idx, args.seed))
     bias = []
     points = [("paper init", u0), ("tuned", u)]
     h = 0.02
     key = jax.random.PRNGKey(args.seed + 7)
     for name, point in points:
-        g = value_and_grad(point, check_idx, steps_sim, t_end, f_end, args.seed)[1]
+        _, g, dropped = masked_value_and_grad(point, check_idx, steps_sim, t_end, f_end, args.seed)
         gv = tu.flatten(g, tu.PAPER_FIELDS)
         dirs = [gv / (np.linalg.norm(gv) + 1e-30)]
         key, sub = jax.random.split(key)
@@ -238,7 +237,8 @@ def main(argv=None):
             fd = (float(exact_loss(up, check_idx, args.seed))
                   - float(exact_loss(dn, check_idx, args.seed))) / (2 * h)
             bias.append({"point": name, "direction": "gradient" if j == 0 else "random",
-                         "pathwise": float(gv @ d), "zeroth_order_exact": fd})
+                         "pathwise": float(gv @ d), "zeroth_order_exact": fd,
+                         "dropped_examples": int(dropped)})
 
     # Held-out Monte-Carlo with the exact controllers --------------------------------------------
     n_eval = 64 if quick else 1000
@@ -304,7 +304,7 @@ def main(argv=None):
         cma_history.append({"env_steps": used, "best_loss": float(min(fs)),
                             "mean_loss": float(np.mean(fs))})
     cma_best = tu.unflatten(jnp.asarray(es.result.xbest, jnp.float32), tu.PAPER_FIELDS, u0)
-    monitor = jnp.arange(20_000, 20_000 + (2 if quick else 16))
+    monitor = jnp.arange(20_000, 20_000 + n_fixed)
     monitor_losses = {
         "paper_init": float(exact_loss(u0, monitor, args.seed)),
         "gradient_tuned": float(exact_loss(u, monitor, args.seed)),
@@ -333,7 +333,7 @@ def main(argv=None):
         "provenance": provenance(),
     }
     atomic_write_json(args.out / "summary.json", summary)
-    plots(args.out, summary, exact_loss, u, quick, args.seed)
+    plots(args.out, summary, exact_loss, u, quick, args.seed, n_fixed if quick else 8)
     plot_scenarios(args.out, robot, f32(jax.tree.map(np.asarray, paper)),
                    f32(jax.tree.map(np.asarray, tuned)), 4.0 if quick else 8.0)
     hp, ht = held_out["paper"], held_out["tuned"]
@@ -350,7 +350,7 @@ def main(argv=None):
         check(args.out / "summary.json", args.check)
 
 
-def plots(out, summary, exact_loss, u, quick, seed):
+def plots(out, summary, exact_loss, u, quick, seed, n_examples):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -375,7 +375,7 @@ def plots(out, summary, exact_loss, u, quick, seed):
     n = 3 if quick else 7
     etas = np.geomspace(0.03, 0.5, n)
     alphas = np.linspace(0.3, 0.99, n)
-    idx = jnp.arange(30_000, 30_000 + (2 if quick else 8))
+    idx = jnp.arange(30_000, 30_000 + n_examples)
     grid = np.zeros((n, n))
     for i, a in enumerate(alphas):
         for j, e in enumerate(etas):

@@ -81,7 +81,7 @@ def test_quick_tuning_run_descends_freezes_and_checks_its_gradient(tmp_path):
     losses = [h["loss"] for h in summary["history"]]
     assert losses[-1] < losses[0]  # quick mode: one fixed batch, the loss goes down
     # The exact law improved too, on the examples it was trained on. (A 2-example held-out
-    # monitor batch is not a fair test of 6 steps on 4 examples: with the wider sensor
+    # monitor batch is not a fair test of 6 steps on 2 examples: with the wider sensor
     # distributions of the robot-ready sensing work it went 0.00084 -> 0.00097.)
     first = summary["first_batch_exact_loss"]
     assert first["gradient_tuned"] < first["paper_init"]
@@ -91,13 +91,15 @@ def test_quick_tuning_run_descends_freezes_and_checks_its_gradient(tmp_path):
     assert ctrl.config.eta_threshold == pytest.approx(summary["tuned"]["eta_threshold"], rel=1e-6)
     # The pathwise gradient of the smooth loss (final temperatures) against a central difference
     # of the exact loss, along the gradient and a random direction at both points: the same sign,
-    # and relative differences measured 0.009 to 0.075 (the relaxation's bias, float32); 0.3 is
-    # 4x the largest, tight enough to fail a gradient off by a factor 1.4 or of the wrong sign.
+    # and relative differences measured 0.005 to 0.052 (the relaxation's bias, float32; quick
+    # mode trains on 2 examples); 0.3 is 6x the largest, tight enough to fail a gradient off by a
+    # factor 1.4 or of the wrong sign. No example was dropped from the check's mean.
     checks = summary["gradient_bias_check"]
     assert len(checks) == 4
     for b in checks:
         pathwise, exact = b["pathwise"], b["zeroth_order_exact"]
         assert np.isfinite(pathwise) and np.isfinite(exact) and exact != 0.0, b
+        assert b["dropped_examples"] == 0, b
         assert np.sign(pathwise) == np.sign(exact), b
         assert abs(pathwise - exact) <= BIAS_RTOL * abs(exact), b
         if b["direction"] == "gradient":
