@@ -161,11 +161,13 @@ def bench_closed_loop(plant, batches, steps, repeats, unroll=1):
 
 @functools.lru_cache(maxsize=None)
 def tuning_loss_programs(plant="longitudinal", steps=1000, remat=False, seed=0):
-    """``(forward, value_and_grad)``, jitted, of the smooth tuning loss of the paper's proposed
-    controller on ``plant`` over a ``steps``-period compiled horizon, as functions of
-    ``(u, indices, horizon, temperature, friction_temperature)`` (all traced).
+    """``(forward, value_and_grad, exact)``, jitted, of the tuning loss of the paper's proposed
+    controller on ``plant`` over a ``steps``-period compiled horizon. ``forward`` and
+    ``value_and_grad`` are the smooth loss as functions of ``(u, indices, horizon, temperature,
+    friction_temperature)`` (all traced); ``exact(u, indices)`` is the exact law (T = 0 and
+    friction 0, static) over the whole horizon.
 
-    One pair per (plant, steps, remat, Monte-Carlo seed), shared by :func:`bench_gradient` and
+    One triple per (plant, steps, remat, Monte-Carlo seed), shared by :func:`bench_gradient` and
     :func:`bench_tuning`, so a program they both run (``--quick``) is compiled once."""
     robot = paper_robot()
     ft = jnp.result_type(float)
@@ -178,7 +180,10 @@ def tuning_loss_programs(plant="longitudinal", steps=1000, remat=False, seed=0):
                              temperature, friction_temperature, remat=remat, fields=fields,
                              plant=plant)
 
-    return jax.jit(loss), jax.jit(jax.value_and_grad(loss))
+    def exact(u, idx):
+        return loss(u, idx, steps, 0.0, 0.0)
+
+    return jax.jit(loss), jax.jit(jax.value_and_grad(loss)), jax.jit(exact)
 
 
 def bench_gradient(batch, steps, repeats, remat=False, plant="longitudinal"):
@@ -187,7 +192,7 @@ def bench_gradient(batch, steps, repeats, remat=False, plant="longitudinal"):
     ft = jnp.result_type(float)
     u = jax.tree.map(lambda x: jnp.asarray(x, ft), tu.from_controller(paper_controller("proposed")))
     idx = jnp.arange(batch)
-    fwd, grad = tuning_loss_programs(plant, steps, remat, 0)
+    fwd, grad, _ = tuning_loss_programs(plant, steps, remat, 0)
     f_first, f_best = timed(fwd, u, idx, steps, 0.05, 0.01, repeats=repeats)
     g_first, g_best = timed(grad, u, idx, steps, 0.05, 0.01, repeats=repeats)
     env = batch * steps
@@ -215,24 +220,16 @@ def bench_tuning(quick, target_fraction, seed=0):
     import optax
     from tune import schedules
 
-    robot = paper_robot()
     ft = jnp.result_type(float)
-    cast = lambda t: jax.tree.map(lambda x: jnp.asarray(x) if np.asarray(x).dtype.kind in "iub"  # noqa: E731
-                                  else jnp.asarray(x, ft), t)
-    base = cast(paper_controller("proposed"))
-    u0 = cast(tu.from_controller(paper_controller("proposed")))
-    dist = mc.Distributions()
+    u0 = jax.tree.map(lambda x: jnp.asarray(x, ft), tu.from_controller(paper_controller("proposed")))
     # quick: the shapes of the quick gradient benchmark, whose compiled value_and_grad it reuses
     batch, horizon = (8, 200) if quick else (16, 3000)
     max_grad_steps = 4 if quick else 60
     monitor_idx = jnp.arange(20_000, 20_000 + (batch if quick else 16))
     fields = tu.PAPER_FIELDS
 
-    def exact(u, idx):  # T = 0 and friction 0 static: the exact limiter and contact law
-        return tu.batch_loss(u, idx, base, seed, dist, robot, horizon, horizon, 0.0, 0.0)
-
-    vg = tuning_loss_programs("longitudinal", horizon, False, seed)[1]  # positional: one cache key
-    ex = jax.jit(exact)
+    # positional arguments: lru_cache keys keyword calls apart
+    _, vg, ex = tuning_loss_programs("longitudinal", horizon, False, seed)
     idx0 = jnp.arange(batch)
     jax.block_until_ready(vg(u0, idx0, horizon, 0.1, 0.02))
     jax.block_until_ready(ex(u0, idx0))
