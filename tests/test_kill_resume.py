@@ -29,14 +29,19 @@ NIGHTLY = os.environ.get("TWIPJAX_PROFILE", "ci") == "nightly"
 KILLS = 20 if NIGHTLY else 2
 KILL_SEED = int(os.environ.get("TWIPJAX_KILL_SEED", "2026"))
 
-MC_ARGS = ["--samples", "100", "--chunk-size", "32", "--duration", "0.5", "--controllers",
-           "mtte,proposed", "--no-figures", "--seed", "5"]
+# The same seed, duration, controllers and chunk program (32 samples, one device) as one of
+# tests/test_monte_carlo.py's script runs, and tune.py's quick programs (2 examples): with the
+# suite's compilation cache, whichever test runs second reuses the other's compiles.
+MC_ARGS = ["--samples", "100", "--chunk-size", "32", "--duration", "0.5", "--no-figures",
+           "--seed", "5"]
 TUNE_ARGS = ["--quick", "--steps", "4", "--batch", "2", "--stop-after", "4", "--checkpoint-every", "1"]
 
 
 @pytest.fixture(scope="module")
 def env(tmp_path_factory):
-    cache = tmp_path_factory.mktemp("jax_cache")
+    """The subprocesses' environment: the suite's compilation cache (``tests/conftest.py``) if it
+    has one, else a private one, with every compile cached (no minimum time or size)."""
+    cache = os.environ.get("JAX_COMPILATION_CACHE_DIR") or tmp_path_factory.mktemp("jax_cache")
     return {**os.environ, "JAX_COMPILATION_CACHE_DIR": str(cache),
             "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
             "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0", "PYTHONUNBUFFERED": "1"}

@@ -80,11 +80,22 @@ def test_wilson_interval():
     assert mc.wilson_interval(10, 10)[1] == pytest.approx(1.0, abs=1e-12)
 
 
+def _run_float32(n, seed, dist, scenario="random"):
+    """``mc.run_chunk`` over samples ``0..n-1`` in float32, the precision ``monte_carlo.py`` runs
+    in unless given ``--x64`` (the README's survival figures come from such runs): x64 off while
+    tracing and running, the controllers cast as the script casts them. Returns numpy trees."""
+    with jax.enable_x64(False):
+        ctrls = jax.tree.map(lambda x: jnp.asarray(x) if np.asarray(x).dtype.kind in "iub"
+                             else jnp.asarray(x, jnp.float32), CTRLS)
+        run = jax.jit(lambda idx: mc.run_chunk(idx, seed, dist, P, ctrls, scenario=scenario))
+        return jax.tree.map(np.asarray, run(jnp.arange(n)))
+
+
 @pytest.mark.slow
 def test_survival_is_monotone_in_friction():
     dist = mc.distributions_from_dict({"ice_mu_s": (0.03, 0.4)})
-    run = jax.jit(lambda idx: mc.run_chunk(idx, 1, dist, P, CTRLS))
-    p, o = run(jnp.arange(2000))
+    p, o = _run_float32(2000, 1, dist)
+    assert p.ice_mu_k.dtype == np.float32 and o.max_abs_pitch.dtype == np.float32
     mu_k = np.asarray(p.ice_mu_k)
     survived = ~(np.asarray(o.fell) | np.asarray(o.diverged))
     edges = np.append(np.quantile(mu_k, [0, 1 / 3, 2 / 3]), mu_k.max() + 1e-9)
@@ -105,8 +116,8 @@ def test_survival_is_monotone_in_friction():
                                               ("deceleration", (4.0, 6.0))])
 def test_proposed_beats_pid_and_mtte_on_the_papers_ice(scenario, length):
     dist = mc.distributions_from_dict({**PAPER_ICE, "patch_length": length})
-    run = jax.jit(lambda idx: mc.run_chunk(idx, 2, dist, P, CTRLS, scenario=scenario))
-    _, o = run(jnp.arange(512))  # the gaps (README: 0.17 / 0.44 / 0.91) dwarf ±0.045 at n = 512
+    # the gaps (README: 0.17 / 0.44 / 0.91) dwarf ±0.045 at n = 512
+    _, o = _run_float32(512, 2, dist, scenario)
     stats = mc.summarize(outcomes_of(o), NAMES)
     prop = stats["proposed"]["survival_wilson95"]
     for other in ("pid", "mtte"):
@@ -115,7 +126,9 @@ def test_proposed_beats_pid_and_mtte_on_the_papers_ice(scenario, length):
 
 def _script(out, *extra, devices=1, env_extra=None):
     env = dict(os.environ)
-    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    if devices != 1:  # one device is the default; XLA_FLAGS enters the compilation-cache key,
+        # so the one-device runs share their compiles with tests/test_kill_resume.py's
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
     env.update(env_extra or {})
     cmd = [sys.executable, str(ROOT / "experiments" / "monte_carlo.py"), "--samples", "40",
            "--duration", "0.5", "--seed", "5", "--out", str(out), "--no-figures", *extra]

@@ -93,3 +93,25 @@ def test_step_height():
     s = make_surface(step_x=1.0, step_height=0.15)
     assert float(ground_height(s, 0.5)) == 0.15
     assert float(ground_height(s, 1.5)) == 0.0
+
+
+def test_one_patch_surface_takes_the_precision_in_force():
+    """The Monte-Carlo's surface template follows the run's precision: a float64 run keeps its
+    patch bounds exact, and a float32 run (``monte_carlo.py`` without ``--x64``) gets float32
+    arrays without a truncation warning. (A template built at import carried the import-time
+    precision into every later run.)"""
+    import warnings
+
+    import jax
+
+    from twipjax.scenarios import one_patch_surface
+
+    with jax.enable_x64(True):
+        s = one_patch_surface(0.1, 1 / 3, 0.2, 0.1)
+        assert s.patch_x_end.dtype == jnp.float64 and s.patch_mu_k.dtype == jnp.float64
+        assert float(s.patch_x_end[0]) == 0.1 + 1 / 3
+    with jax.enable_x64(False), warnings.catch_warnings():
+        warnings.simplefilter("error")
+        s = one_patch_surface(0.1, 1 / 3, 0.2, 0.1)
+        assert s.patch_x_end.dtype == jnp.float32
+        assert float(s.patch_x_end[0]) == float(jnp.float32(0.1) + jnp.float32(1 / 3))

@@ -50,9 +50,13 @@ def test_yaw_gain_gradient_on_the_full_plant():
         log_yaw_gains=jnp.asarray(u.log_yaw_gains) + np.log(scale)))[0])
         for scale in (0.03, 0.1, 0.3)] + [float(value)]
     assert all(a > b for a, b in zip(values, values[1:])), values
-    # the longitudinal plant has no yaw: the same field gets exactly zero gradient
-    lon = jax.grad(lambda u: loss(u, "longitudinal"))(u)
-    np.testing.assert_array_equal(np.asarray(lon.log_yaw_gains), 0.0)
+    # the longitudinal plant has no yaw: the same field gets exactly zero derivative (forward
+    # mode along the two yaw gains: the same two numbers as the gradient's yaw entries, for half
+    # the compile time of a reverse pass)
+    lon = jax.jit(jax.jacfwd(lambda y: loss(u._replace(log_yaw_gains=y), "longitudinal")))(
+        jnp.asarray(u.log_yaw_gains))
+    assert lon.shape == (2,)
+    np.testing.assert_array_equal(np.asarray(lon), 0.0)
     assert float(value) > 0
 
 

@@ -70,13 +70,15 @@ def profile_reference(profile: Profile, t):
 
 ACROSS = 1.0e6
 """m: a patch's Y bound that no track reaches (the patch spans the whole width)."""
-_ONE_PATCH = make_surface([Patch(1.0, 2.0, *ICE)], floor=FLOOR)
 
 
 def one_patch_surface(x_start, length, mu_s, mu_k, y_min=-ACROSS, y_max=ACROSS) -> Surface:
     """The paper's floor with one patch ``x_start <= X < x_start + length`` (m), ``y_min <= Y <
-    y_max``, of friction ``(mu_s, mu_k)``; every argument may be traced (no recompilation)."""
-    t = _ONE_PATCH
+    y_max``, of friction ``(mu_s, mu_k)``; every argument may be traced (no recompilation).
+
+    The template is built at each call, so that its arrays take the precision in force then (a
+    template built at import would round a float64 run's patch to float32, or the reverse)."""
+    t = make_surface([Patch(1.0, 2.0, *ICE)], floor=FLOOR)
     return t._replace(
         patch_x_start=t.patch_x_start.at[0].set(x_start),
         patch_x_end=t.patch_x_end.at[0].set(x_start + length),

@@ -217,17 +217,25 @@ def _quat(pitch, yaw):
     return jnp.stack([cy * cp, -sy * sp, cy * sp, sy * cp])
 
 
-@functools.partial(jax.jit, static_argnames="options")
 def rolling_state(robot: RobotParams, x=0.0, y=0.0, yaw=0.0, pitch=0.0, v=0.0, pitch_rate=0.0,
                   yaw_rate=0.0, ground=0.0, surface: Surface | None = None,
                   options: MjxOptions = DEFAULT_OPTIONS):
     """An ``mjx.Data`` resting on ground of height ``ground`` and rolling without slip at ``v``.
 
     Pure and traceable; jitted, so that outside a trace it runs as one compiled program (an
-    op-by-op ``mjx.forward`` costs ~35 s of dispatch on a CPU)."""
+    op-by-op ``mjx.forward`` costs ~35 s of dispatch on a CPU). Every argument but ``options``
+    is traced and passed on positionally, so calls that set different keywords share one
+    compiled program per ``options`` (a keyword left at its default would otherwise be folded in
+    as a constant, a new program for each set of keywords given)."""
+    surface = make_surface() if surface is None else surface
+    return _rolling_state(robot, x, y, yaw, pitch, v, pitch_rate, yaw_rate, ground, surface,
+                          options)
+
+
+@functools.partial(jax.jit, static_argnames="options")
+def _rolling_state(robot, x, y, yaw, pitch, v, pitch_rate, yaw_rate, ground, surface, options):
     from mujoco import mjx
 
-    surface = make_surface() if surface is None else surface
     mx = model_for(robot, surface, options)
     sink = base_model(options)[2]
     half = 0.5 * robot.track
