@@ -85,8 +85,8 @@ def _run_float32(n, seed, dist, scenario="random"):
     in unless given ``--x64`` (the README's survival figures come from such runs): x64 off while
     tracing and running, the controllers cast as the script casts them. Returns numpy trees."""
     with jax.enable_x64(False):
-        ctrls = jax.tree.map(lambda x: jnp.asarray(x) if np.asarray(x).dtype.kind in "iub"
-                             else jnp.asarray(x, jnp.float32), CTRLS)
+        ctrls = jax.tree.map(lambda x: jnp.asarray(x, {"b": bool, "f": jnp.float32}.get(
+            np.asarray(x).dtype.kind, jnp.int32)), CTRLS)
         run = jax.jit(lambda idx: mc.run_chunk(idx, seed, dist, P, ctrls, scenario=scenario))
         return jax.tree.map(np.asarray, run(jnp.arange(n)))
 
