@@ -17,6 +17,9 @@ from twipjax.dynamics.surface import make_surface
 from twipjax.optimize import monte_carlo as mc
 from twipjax.scenarios import stack
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+from _common import f32  # noqa: E402
+
 P = paper_robot()
 ROOT = Path(__file__).resolve().parents[1]
 NAMES = ["pid", "mtte", "proposed"]
@@ -83,10 +86,10 @@ def test_wilson_interval():
 def _run_float32(n, seed, dist, scenario="random"):
     """``mc.run_chunk`` over samples ``0..n-1`` in float32, the precision ``monte_carlo.py`` runs
     in unless given ``--x64`` (the README's survival figures come from such runs): x64 off while
-    tracing and running, the controllers cast as the script casts them. Returns numpy trees."""
+    tracing and running, the controllers cast by the scripts' ``f32`` (from host arrays, so the
+    integer leaves become int32 as they are in a script). Returns numpy trees."""
     with jax.enable_x64(False):
-        ctrls = jax.tree.map(lambda x: jnp.asarray(x, {"b": bool, "f": jnp.float32}.get(
-            np.asarray(x).dtype.kind, jnp.int32)), CTRLS)
+        ctrls = f32(jax.tree.map(np.asarray, CTRLS))
         run = jax.jit(lambda idx: mc.run_chunk(idx, seed, dist, P, ctrls, scenario=scenario))
         return jax.tree.map(np.asarray, run(jnp.arange(n)))
 
