@@ -1,10 +1,26 @@
 """Test configuration: float64 everywhere (as the reference tolerances assume) and a PRNG key."""
 
+import importlib.metadata
 import os
 
-import jax
-import pytest
-from hypothesis import HealthCheck, settings
+# XLA:CPU compiles with its older elemental emitters in the test run (--xla_cpu_use_fusion_emitters
+# =false): a third less compile time per program (the MJX reverse-mode rollout 44 -> 29 s, a
+# tuning-loss gradient 13.5 -> 9.3 s, measured on the 2-core CI machine) at the same run time,
+# and compiles are most of the suite's time. It is set before JAX starts, so the xdist workers
+# and every script the tests launch inherit it. The programs are the same; float64 results agree
+# to the last bits, float32 closed loops drift within their rounding (4e-4 relative on a 1.5 s
+# tuning loss). The committed results and the scripts run with XLA's defaults;
+# TWIPJAX_TEST_XLA_DEFAULTS=1 runs the suite with them too. XLA aborts on a flag it does not
+# know, so it is set only for the jaxlib series it was checked with (0.10).
+FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
+if (os.environ.get("TWIPJAX_TEST_XLA_DEFAULTS", "0") != "1"
+        and importlib.metadata.version("jaxlib").startswith("0.10.")
+        and FAST_COMPILE_FLAG not in os.environ.get("XLA_FLAGS", "")):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE_FLAG}".strip()
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+from hypothesis import HealthCheck, settings  # noqa: E402
 
 # Property-based tests (tests/test_hostile_inputs.py) take their example counts as multiples of
 # the profile's max_examples: "ci" (default) runs over 10 000 generated cases in total with a

@@ -131,7 +131,8 @@ def _script(out, *extra, devices=1, env_extra=None):
     env = dict(os.environ)
     if devices != 1:  # one device is the default; XLA_FLAGS enters the compilation-cache key,
         # so the one-device runs share their compiles with tests/test_kill_resume.py's
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+        env["XLA_FLAGS"] = (f"{env.get('XLA_FLAGS', '')} "  # the suite's flags (conftest.py) too
+                            f"--xla_force_host_platform_device_count={devices}").strip()
     env.update(env_extra or {})
     cmd = [sys.executable, str(ROOT / "experiments" / "monte_carlo.py"), "--samples", "40",
            "--duration", "0.5", "--seed", "5", "--out", str(out), "--no-figures", *extra]
