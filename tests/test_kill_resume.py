@@ -29,9 +29,10 @@ NIGHTLY = os.environ.get("TWIPJAX_PROFILE", "ci") == "nightly"
 KILLS = 20 if NIGHTLY else 2
 KILL_SEED = int(os.environ.get("TWIPJAX_KILL_SEED", "2026"))
 
-# The same seed, duration, controllers and chunk program (32 samples, one device) as one of
-# tests/test_monte_carlo.py's script runs, and tune.py's quick programs (2 examples): with the
-# suite's compilation cache, whichever test runs second reuses the other's compiles.
+# tune.py's quick programs (2 examples) as tests/test_tune.py's run: with the suite's
+# compilation cache, whichever test runs second reuses the other's compiles. (The MC chunk
+# program matched tests/test_monte_carlo.py's script runs too until those took XLA's default
+# emitters, which enter the cache key, for their device-count check.)
 MC_ARGS = ["--samples", "100", "--chunk-size", "32", "--duration", "0.5", "--no-figures",
            "--seed", "5"]
 TUNE_ARGS = ["--quick", "--steps", "4", "--batch", "2", "--stop-after", "4", "--checkpoint-every", "1"]

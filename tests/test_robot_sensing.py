@@ -177,16 +177,18 @@ def test_estimator_gradients_switch_changes_reverse_mode_only():
     data, _ = paper_scenario("acceleration", P, duration=0.6)
     sens = realistic_sensors()
 
-    def final_pitch(scale, keep):
-        c = paper_controller("proposed", estimator_gradients=keep)
+    def final_pitch(scale, keep):  # keep traced: both settings run one compiled program
+        c = paper_controller("proposed")._replace(estimator_gradients=keep)
         c = c._replace(gains=c.gains * scale)
         tr = sim.simulate("longitudinal", lon.rolling_state(P), data.reference, P, data.surface,
                           c, sens, jax.random.PRNGKey(0))
         return tr.pitch[-1], tr.torque
 
-    (p1, t1), (p0, t0) = (jax.jit(lambda k=k: final_pitch(1.0, k))() for k in (1.0, 0.0))
+    forward = jax.jit(final_pitch)
+    (p1, t1), (p0, t0) = (forward(1.0, k) for k in (1.0, 0.0))
     np.testing.assert_array_equal(np.asarray(t1), np.asarray(t0))  # same forward, bit for bit
-    g1, g0 = (float(jax.jit(jax.grad(lambda s, k=k: final_pitch(s, k)[0]))(1.0)) for k in (1.0, 0.0))
+    grad = jax.jit(jax.grad(lambda s, k: final_pitch(s, k)[0]))
+    g1, g0 = (float(grad(1.0, k)) for k in (1.0, 0.0))
     assert np.isfinite(g1) and np.isfinite(g0) and g1 != g0
     with pytest.raises(ValueError, match="estimator_gradients"):
         paper_controller("proposed", estimator_gradients=0.5)
