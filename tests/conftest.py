@@ -63,3 +63,23 @@ def paper_grid_run():
     cases, data, ctrl = reproduce.grid(robot)
     traj = jax.jit(lambda d, c: reproduce.simulate_grid(robot, d, c))(data, ctrl)
     return cases, data, traj
+
+
+# The longest test files first (their measured times in a whole-suite run on the 2-core CPU,
+# longest first, from 255 s down to 59 s), then the rest in their collected order. xdist's
+# `--dist loadfile` hands whole files to whichever worker is free, in collection order, so the
+# longest-first order keeps one worker from running a long file alone at the end (a simulation
+# of the measured times: 1229 s alphabetically, 1185 s longest first, against 1184 s for a
+# perfect split). Only the order changes, never what runs.
+LONGEST_FILES_FIRST = (
+    "test_mjx.py", "test_monte_carlo.py", "test_switching.py", "test_tune.py", "test_tune_full.py",
+    "test_kill_resume.py", "test_tuning_benchmark.py", "test_benchmark.py",
+    "test_worst_case_script.py", "test_full_closed_form.py", "test_adaptive_threshold_script.py",
+    "test_realistic_studies.py", "test_hostile_inputs.py", "test_monte_carlo_script.py",
+    "test_robot_sensing.py",
+)
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(LONGEST_FILES_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: order kept within
