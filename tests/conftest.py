@@ -15,7 +15,8 @@ import os
 FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
 if (os.environ.get("TWIPJAX_TEST_XLA_DEFAULTS", "0") != "1"
         and importlib.metadata.version("jaxlib").startswith("0.10.")
-        and FAST_COMPILE_FLAG not in os.environ.get("XLA_FLAGS", "")):
+        # a value of the flag that the caller set (true or false) stands
+        and FAST_COMPILE_FLAG.split("=")[0] not in os.environ.get("XLA_FLAGS", "")):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE_FLAG}".strip()
 
 import jax  # noqa: E402
