@@ -3,21 +3,28 @@
 import importlib.metadata
 import os
 
-# XLA:CPU compiles with its older elemental emitters in the test run (--xla_cpu_use_fusion_emitters
-# =false): a third less compile time per program (the MJX reverse-mode rollout 44 -> 29 s, a
-# tuning-loss gradient 13.5 -> 9.3 s, measured on the 2-core CI machine) at the same run time,
-# and compiles are most of the suite's time. It is set before JAX starts, so the xdist workers
-# and every script the tests launch inherit it. The programs are the same; float64 results agree
-# to the last bits, float32 closed loops drift within their rounding (4e-4 relative on a 1.5 s
-# tuning loss). The committed results and the scripts run with XLA's defaults;
-# TWIPJAX_TEST_XLA_DEFAULTS=1 runs the suite with them too. XLA aborts on a flag it does not
-# know, so it is set only for the jaxlib series it was checked with (0.10).
-FAST_COMPILE_FLAG = "--xla_cpu_use_fusion_emitters=false"
+# The test run compiles with two XLA:CPU options, set before JAX starts so the xdist workers and
+# every script the tests launch inherit them; compiles are most of the suite's time, and both
+# leave the programs' run time as it was (measured on the 2-core CI machine, one program at a
+# time, same day):
+# - --xla_cpu_use_fusion_emitters=false, the older elemental emitters: a third less compile time
+#   per program (the MJX reverse-mode rollout 44 -> 29 s, a tuning-loss gradient 13.5 -> 9.3 s);
+# - --xla_backend_optimization_level=2, LLVM's -O2 instead of XLA's default -O3: a float32
+#   Monte-Carlo chunk program 7.1 -> 4.6 s, a tuning-loss gradient 11.0 -> 10.2 s, the paper grid
+#   2.2 -> 1.9 s (no change on the MJX gradient, whose compile is not in LLVM); its 512-sample
+#   8 s run 8.8 s either way. Whole suite 968 -> 892 s.
+# The programs are the same; float64 results agree to the last bits or within a few ulps,
+# float32 closed loops drift within their rounding (4e-4 relative on a 1.5 s tuning loss). The
+# committed results and the scripts run with XLA's defaults; TWIPJAX_TEST_XLA_DEFAULTS=1 runs the
+# suite with them too. A flag the caller already set in XLA_FLAGS (to any value) stands. XLA
+# aborts on a flag it does not know, so they are set only for the jaxlib series they were checked
+# with (0.10).
+SUITE_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false", "--xla_backend_optimization_level=2")
 if (os.environ.get("TWIPJAX_TEST_XLA_DEFAULTS", "0") != "1"
-        and importlib.metadata.version("jaxlib").startswith("0.10.")
-        # a value of the flag that the caller set (true or false) stands
-        and FAST_COMPILE_FLAG.split("=")[0] not in os.environ.get("XLA_FLAGS", "")):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {FAST_COMPILE_FLAG}".strip()
+        and importlib.metadata.version("jaxlib").startswith("0.10.")):
+    for _flag in SUITE_XLA_FLAGS:
+        if _flag.split("=")[0] not in os.environ.get("XLA_FLAGS", ""):
+            os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_flag}".strip()
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

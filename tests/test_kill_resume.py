@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -89,19 +90,27 @@ def _mc_result(out: Path):
     return summary, samples
 
 
-@pytest.mark.slow
-def test_monte_carlo_killed_anywhere_resumes_bit_identically(tmp_path, env):
-    ref = tmp_path / "straight"
+@pytest.fixture(scope="module")
+def mc_runs(tmp_path_factory, env):
+    """Two uninterrupted ``monte_carlo.py`` runs of MC_ARGS: ``(reference, warm, cold_s,
+    warm_s)``. The first also fills the compilation cache; the second, warm, times a relaunch
+    (the kill test's delays) and is the damaged-chunks test's starting run."""
+    tmp = tmp_path_factory.mktemp("mc_runs")
     t0 = time.time()
-    _run(_script("monte_carlo.py", ref, MC_ARGS), env)  # also fills the compilation cache
+    _run(_script("monte_carlo.py", tmp / "straight", MC_ARGS), env)
+    started = time.time()
+    _run(_script("monte_carlo.py", tmp / "warm", MC_ARGS), env)
+    return tmp / "straight", tmp / "warm", started - t0, time.time() - started
+
+
+@pytest.mark.slow
+def test_monte_carlo_killed_anywhere_resumes_bit_identically(tmp_path, env, mc_runs):
+    ref, _, cold, warm = mc_runs
     rng = random.Random(KILL_SEED)
     out = tmp_path / "killed"
-    started = time.time()
-    _run(_script("monte_carlo.py", tmp_path / "timing", MC_ARGS), env)
-    warm = time.time() - started
     killed, _ = _kill_and_resume(_script("monte_carlo.py", out, MC_ARGS), env, rng, KILLS,
                                  max_delay=1.1 * warm)
-    assert killed, f"no run was killed (warm run {warm:.1f} s, reference {started - t0:.1f} s)"
+    assert killed, f"no run was killed (warm run {warm:.1f} s, reference {cold:.1f} s)"
     (s_ref, a_ref), (s_out, a_out) = _mc_result(ref), _mc_result(out)
     assert sorted(a_ref) == sorted(a_out)
     for k in a_ref:
@@ -114,11 +123,11 @@ def test_monte_carlo_killed_anywhere_resumes_bit_identically(tmp_path, env):
 
 
 @pytest.mark.slow
-def test_damaged_chunks_are_recomputed_and_a_damaged_manifest_is_refused(tmp_path, env):
+def test_damaged_chunks_are_recomputed_and_a_damaged_manifest_is_refused(tmp_path, env, mc_runs):
     out = tmp_path / "run"
+    shutil.copytree(mc_runs[1], out)  # a finished run of MC_ARGS (the fixture's warm one)
     cmd = _script("monte_carlo.py", out, MC_ARGS)
-    _run(cmd, env)
-    reference = _mc_result(out)[1]
+    reference = _mc_result(mc_runs[0])[1]  # the other uninterrupted run: the same bits
     chunks = out / "chunks"
     # 1. truncated (a half-written file copied over by hand, or a full disk)
     data = (chunks / "chunk_000001.npz").read_bytes()

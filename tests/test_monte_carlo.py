@@ -19,7 +19,7 @@ from twipjax.scenarios import stack
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 from _common import f32  # noqa: E402
-from conftest import FAST_COMPILE_FLAG  # noqa: E402
+from conftest import SUITE_XLA_FLAGS  # noqa: E402
 
 P = paper_robot()
 ROOT = Path(__file__).resolve().parents[1]
@@ -129,12 +129,16 @@ def test_proposed_beats_pid_and_mtte_on_the_papers_ice(scenario, length):
 
 
 def _script(out, *extra, devices=1, env_extra=None):
-    """monte_carlo.py with XLA's default CPU emitters, as users run it: the per-sample bits are
-    the same for any device count with those; with the suite's faster-compiling elemental
-    emitters (conftest.py) a sharded run differs in float32's last bit (measured 3.7e-8 in
-    max |pitch| with 2 and 4 devices), while any chunk size on one device still agrees."""
+    """monte_carlo.py with XLA's default options, as users run it (the suite's compile flags,
+    conftest.SUITE_XLA_FLAGS, removed): the per-sample bits are the same for any device count
+    with those; with the suite's faster-compiling elemental emitters a sharded run differs in
+    float32's last bit (measured 3.7e-8 in max |pitch| with 2 and 4 devices), while any chunk
+    size on one device still agrees."""
     env = dict(os.environ)
-    env["XLA_FLAGS"] = env.get("XLA_FLAGS", "").replace(FAST_COMPILE_FLAG, "").strip()
+    flags = env.get("XLA_FLAGS", "")
+    for flag in SUITE_XLA_FLAGS:
+        flags = flags.replace(flag, "")
+    env["XLA_FLAGS"] = " ".join(flags.split())
     if devices != 1:
         env["XLA_FLAGS"] += f" --xla_force_host_platform_device_count={devices}"
     env.update(env_extra or {})
