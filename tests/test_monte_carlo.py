@@ -97,8 +97,11 @@ def _run_float32(n, seed, dist, scenario="random"):
 
 @pytest.mark.slow
 def test_survival_is_monotone_in_friction():
+    # 1000 samples, 333 per third of μ_k (measured survival, lowest third to highest: pid 0.57,
+    # 0.87, 0.97; mtte 0.63, 0.90, 0.99; proposed 0.90, 0.98, 1.00): enough to show each
+    # controller's rise beyond its Wilson 95 % intervals, which 2000 samples only made narrower
     dist = mc.distributions_from_dict({"ice_mu_s": (0.03, 0.4)})
-    p, o = _run_float32(2000, 1, dist)
+    p, o = _run_float32(1000, 1, dist)
     assert p.ice_mu_k.dtype == np.float32 and o.max_abs_pitch.dtype == np.float32
     mu_k = np.asarray(p.ice_mu_k)
     survived = ~(np.asarray(o.fell) | np.asarray(o.diverged))
@@ -112,7 +115,9 @@ def test_survival_is_monotone_in_friction():
         for (_, w0), (_, w1) in zip(rates, rates[1:]):
             assert w1[1] >= w0[0], (name, rates)  # more friction never hurts beyond sampling error
         assert rates[-1][0] >= rates[0][0], (name, rates)
-    assert survived[mu_k < edges[1], 0].mean() < 0.95  # the low-friction third is hard for pid
+        # ... and from the lowest third to the middle one it helps beyond sampling error
+        assert rates[0][1][1] < rates[1][1][0], (name, rates)
+    assert survived[mu_k < edges[1], 0].mean() < 0.75  # the low-friction third is hard for pid (0.57)
 
 
 @pytest.mark.slow
