@@ -171,17 +171,31 @@ def test_chunk_digest_covers_names_dtypes_shapes_and_bytes(tmp_path):
     assert array_digest(dict(reversed(list(a.items())))) == base  # order-free
 
 
+def _large_cache_entries(env, min_bytes=100_000):
+    """Names of the compilation cache's entries of at least ``min_bytes`` (compiled programs of
+    the size of a tuning gradient; eager ops and small helpers are a few kB)."""
+    cache = Path(env["JAX_COMPILATION_CACHE_DIR"])
+    return {p.name for p in cache.glob("*") if p.is_file() and p.stat().st_size >= min_bytes}
+
+
 @pytest.mark.slow
 def test_tune_killed_anywhere_resumes_bit_identically(tmp_path, env):
     ref = tmp_path / "straight"
+    before = _large_cache_entries(env)
     t0 = time.time()
     _run(_script("tune.py", ref, TUNE_ARGS), env)
     cold = time.time() - t0
     rng = random.Random(KILL_SEED + 1)
     out = tmp_path / "killed"
-    started = time.time()
-    _run(_script("tune.py", tmp_path / "timing", TUNE_ARGS), env)
-    warm = time.time() - started
+    if _large_cache_entries(env) - before:
+        # the reference run compiled its programs: a second run times a warm relaunch
+        started = time.time()
+        _run(_script("tune.py", tmp_path / "timing", TUNE_ARGS), env)
+        warm = time.time() - started
+    else:
+        # it found them all in the cache (tests/test_tune.py's quick run compiles the same
+        # ones), so it was itself a warm relaunch
+        warm = cold
     killed, _ = _kill_and_resume(_script("tune.py", out, TUNE_ARGS), env, rng, KILLS,
                                  max_delay=1.1 * warm,
                                  resume_cmd=_script("tune.py", out, TUNE_ARGS, ["--resume"]))
