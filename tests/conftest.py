@@ -75,10 +75,13 @@ def paper_grid_run():
 
 # The longest test files first (their measured times in a whole-suite run on the 2-core CPU,
 # longest first, from 255 s down to 59 s), then the rest in their collected order. xdist's
-# `--dist loadfile` hands whole files to whichever worker is free, in collection order, so the
-# longest-first order keeps one worker from running a long file alone at the end (a simulation
-# of the measured times: 1229 s alphabetically, 1185 s longest first, against 1184 s for a
-# perfect split). Only the order changes, never what runs.
+# `--dist loadfile` hands whole files to whichever worker is free, in collection order when
+# given `--no-loadscope-reorder` (pyproject.toml; by default it reorders files by test count,
+# which overrode this order until 2026-12-17), so the longest-first order keeps one worker from
+# running a long file alone at the end (a simulation of the measured times: 1229 s
+# alphabetically, 1185 s longest first, against 1184 s for a perfect split), and
+# test_tune.py's quick run compiles before test_kill_resume.py's tune test reuses it. Only the
+# order changes, never what runs.
 LONGEST_FILES_FIRST = (
     "test_mjx.py", "test_monte_carlo.py", "test_switching.py", "test_tune.py", "test_tune_full.py",
     "test_kill_resume.py", "test_tuning_benchmark.py", "test_benchmark.py",
