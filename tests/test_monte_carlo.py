@@ -125,8 +125,10 @@ def test_survival_is_monotone_in_friction():
                                               ("deceleration", (4.0, 6.0))])
 def test_proposed_beats_pid_and_mtte_on_the_papers_ice(scenario, length):
     dist = mc.distributions_from_dict({**PAPER_ICE, "patch_length": length})
-    # the gaps (README: 0.17 / 0.44 / 0.91) dwarf ±0.045 at n = 512
-    _, o = _run_float32(512, 2, dist, scenario)
+    # the gaps dwarf the intervals at n = 256 (measured, pid / mtte / proposed: acceleration
+    # 0.004 / 0.27 [0.22, 0.33] / 0.87 [0.82, 0.91], deceleration 0.000 / 0.27 / 0.89 [0.85,
+    # 0.92]); 512 samples gave the same rates within 0.02 at twice the run time
+    _, o = _run_float32(256, 2, dist, scenario)
     stats = mc.summarize(outcomes_of(o), NAMES)
     prop = stats["proposed"]["survival_wilson95"]
     for other in ("pid", "mtte"):
