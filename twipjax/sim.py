@@ -137,6 +137,8 @@ class SummaryAcc(NamedTuple):
 
 
 def summary_init() -> SummaryAcc:
+    """The summary reduction's state before the first period: every maximum, sum and count 0,
+    not diverged, not stopped (float and bool () arrays of the precision in force)."""
     zero, no = jnp.zeros(()), jnp.zeros((), bool)
     return SummaryAcc(zero, zero, zero, zero, no, zero, zero, no)
 

@@ -275,6 +275,12 @@ class FrozenConfig:
     schedule: dict | None = None
 
     def to_dict(self) -> dict:
+        """The configuration as a current-version (v4) document, the inverse of :meth:`from_dict`.
+
+        Field names and units are the file format's (module docstring): seconds, N·m, rad/s,
+        degrees. With a gain schedule the ``gains`` section holds only the yaw gains and
+        ``eta_threshold`` is left out; an older version's configuration is written as v4.
+        """
         scheduled = self.schedule is not None
         gains = dict(zip(YAW_GAIN_NAMES, self.yaw_gains)) if scheduled else \
             dict(zip(GAIN_NAMES + YAW_GAIN_NAMES, self.gains + self.yaw_gains))
@@ -538,10 +544,14 @@ class FrozenController:
     # -- construction -------------------------------------------------------------------------
     @classmethod
     def paper(cls, mode: str = "proposed", robot: RobotParams | None = None) -> FrozenController:
+        """The paper's controller (§4) as a runtime: :func:`paper_config` of ``mode`` (``"pid"``,
+        ``"mtte"`` or ``"proposed"``) and ``robot`` (the paper's robot when None)."""
         return cls(paper_config(mode, robot))
 
     @classmethod
     def from_dict(cls, doc: Any) -> FrozenController:
+        """A runtime for a parsed document of any readable version (see
+        :meth:`FrozenConfig.from_dict`); an invalid one is a ``ValueError`` naming the field."""
         return cls(FrozenConfig.from_dict(doc))
 
     @classmethod

@@ -44,6 +44,15 @@ from twipjax.dynamics.surface import MAX_PATCHES, Surface, friction_at, make_sur
 
 
 class MjxOptions(NamedTuple):
+    """Static settings of the MJX plant (hashable: jit's ``static_argnames`` and the model cache).
+
+    ``iterations`` and ``ls_iterations`` are the Newton solver's iteration and line-search
+    iteration counts (``iterations = 1`` for reverse-mode gradients, module docstring);
+    ``friction_blend`` in [0, 1] maps the surface's coefficients to MuJoCo's single one,
+    μ = μ_k + friction_blend (μ_s − μ_k) (0: kinetic, 1: static; :mod:`twipjax.dynamics.mjcf`);
+    ``dt`` is the model's timestep in s, which every ``step_with_contact`` call must match.
+    """
+
     iterations: int = 4
     ls_iterations: int = 8
     friction_blend: float = 0.0
@@ -63,6 +72,14 @@ PENDULUM, WHEEL_L, WHEEL_R = 1, 2, 3
 
 
 class MjxContactInfo(NamedTuple):
+    """What :func:`step_with_contact` reports about the ground contact after one step.
+
+    ``normal_force``: () N, the total normal force on both wheels, estimated from the chassis'
+    vertical momentum balance (0 when airborne: every contact more than 1 mm apart);
+    ``mu_k``: (2,) the surface's kinetic friction coefficient under the left and the right wheel
+    (:func:`twipjax.dynamics.surface.friction_at`; not the ``friction_blend``-mapped one).
+    """
+
     normal_force: Any  # () N, total (estimated from the chassis' vertical momentum)
     mu_k: Any  # (2,) the paper-table kinetic coefficient under each wheel
 

@@ -59,6 +59,9 @@ class NativeTwip:
         self._mujoco.mj_forward(m, d)
 
     def attitude(self):
+        """``(pitch, yaw)`` in rad from the free joint's quaternion, as
+        :func:`twipjax.dynamics.mjx_plant.attitude`: pitch is the lean of the body axis along the
+        heading (positive forward), yaw the heading (counter-clockwise seen from above)."""
         q = self.data.qpos[3:7]
         w, x, y, z = q
         y_b = (2 * (x * y - w * z), 1 - 2 * (x * x + z * z))
@@ -83,6 +86,9 @@ class NativeTwip:
         }
 
     def step(self, tau_left: float, tau_right: float):
+        """Advance one ``mj_step`` of ``dt`` with these wheel torques (N·m, positive driving
+        forward), each clipped to ±``torque_max``; the clipped pair is what :meth:`read` reports
+        as applied."""
         lim = self.robot.torque_max
         self.applied = np.clip([tau_left, tau_right], -lim, lim)
         self.data.ctrl[:] = self.applied
@@ -90,10 +96,12 @@ class NativeTwip:
 
     @property
     def x(self) -> float:
+        """m, the axle centre's world x position (the free joint's)."""
         return float(self.data.qpos[0])
 
     @property
     def forward_speed(self) -> float:
+        """m/s, the axle centre's world velocity along the heading (positive forward)."""
         _, yaw = self.attitude()
         return float(self.data.qvel[0] * math.cos(yaw) + self.data.qvel[1] * math.sin(yaw))
 

@@ -50,6 +50,14 @@ class SurfaceBox(NamedTuple):
 
 
 class SurfaceParams(NamedTuple):
+    """One ice patch the adversary proposes (a pytree; each field a () array, traceable).
+
+    ``patch_start``: m, the world X at which the patch begins (the robot starts at X = 0 and
+    drives towards +X); ``patch_length``: m, its extent along X; ``mu_k``: its kinetic friction
+    coefficient (μ_s = μ_k / ``SurfaceBox.mu_k_ratio``). :func:`to_params` maps an unconstrained
+    ``z`` into a box, :func:`from_params` back.
+    """
+
     patch_start: Any  # () m
     patch_length: Any  # () m
     mu_k: Any  # ()
@@ -71,6 +79,7 @@ def check_box(box: SurfaceBox) -> SurfaceBox:
 
 
 def check_scenario(name: str) -> str:
+    """``name`` if it is one of :data:`SCENARIOS`, else a ``ValueError`` listing them."""
     if name not in SCENARIOS:
         raise ValueError(f"unknown scenario {name!r}; expected one of {list(SCENARIOS)}")
     return name
@@ -86,6 +95,12 @@ def to_params(z, box: SurfaceBox) -> SurfaceParams:
 
 
 def from_params(p: SurfaceParams, box: SurfaceBox):
+    """The unconstrained ``z`` (3,) of a surface in the box, the inverse of :func:`to_params`.
+
+    The coordinates (patch start, length, μ_k) are taken to the unit interval, clipped to
+    [1e-6, 1 − 1e-6] (a surface on or beyond the box's edge maps to a finite ``z`` near it), and
+    through the logit.
+    """
     lo = jnp.array([box.patch_start[0], box.patch_length[0], box.mu_k[0]])
     hi = jnp.array([box.patch_start[1], box.patch_length[1], box.mu_k[1]])
     u = (jnp.stack([p.patch_start, p.patch_length, p.mu_k]) - lo) / (hi - lo)

@@ -32,6 +32,16 @@ EVOSAX_METHODS = {"evosax_cma": "CMA_ES", "evosax_openes": "Open_ES", "guided_es
 
 
 class AskTell(NamedTuple):
+    """One searcher as five functions closing over its hyperparameters (module docstring).
+
+    ``init(key) -> state``; ``ask(key, state) -> (population (P, n), state)``, the candidates
+    to evaluate; ``tell(population, fitness (P,), state, grad=None) -> state``, their fitness
+    (minimised; non-finite values are replaced, never ranked best) and optionally a surrogate
+    gradient (used by GuidedES only); ``mean(state) -> (n,)``, the point the search would return
+    now; ``popsize(state) -> int``, the current population size P (IPOP doubles it at a
+    restart). The state may be a mutable host object (pycma) or a pytree (evosax).
+    """
+
     init: Callable
     ask: Callable
     tell: Callable

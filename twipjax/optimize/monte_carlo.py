@@ -75,6 +75,10 @@ SCENARIOS = ("random", "acceleration", "deceleration", "solo_wheel")
 
 
 class Distributions(NamedTuple):
+    """The Monte-Carlo study's sampling distributions: the table in the module docstring gives
+    every field's meaning, default and units (each range ``(low, high)``, uniform unless noted
+    log-uniform; the ``*_rel`` fields the half-widths x of the U(1 − x, 1 + x) robot scales)."""
+
     ice_mu_s: tuple = (0.05, 0.40)
     ice_mu_k_ratio: tuple = (0.30, 1.00)
     patch_start: tuple = (0.5, 3.0)
@@ -302,6 +306,9 @@ def sample_sensors(p: SampleParams) -> SensorConfig:
 
 
 def perturbed_robot(p: SampleParams, nominal: RobotParams) -> RobotParams:
+    """The plant's robot of one sample: ``nominal`` with m_B and m_W scaled by ``p.mass_scale``,
+    I_2, I_1, I_3 and J_W by ``p.inertia_scale`` and l by ``p.l_scale`` (every other field, and
+    the controller's model, stays nominal)."""
     return nominal._replace(
         m_body=nominal.m_body * p.mass_scale, m_wheel=nominal.m_wheel * p.mass_scale,
         I_pitch=nominal.I_pitch * p.inertia_scale, I_roll=nominal.I_roll * p.inertia_scale,

@@ -14,6 +14,15 @@ from twipjax.sim import Trajectory, summarize
 
 
 class Outcome(NamedTuple):
+    """One run's outcome in the paper's units (module docstring).
+
+    ``fell``: () bool, the robot fell (|θ| > 50°) or the state diverged, either of which stops
+    the run; ``fall_time_s``: () s, the time of that period, or the run's duration if it never
+    fell (never NaN); ``max_abs_pitch_deg``: () deg, the largest |θ|; ``max_wheel_slip_mps``:
+    () m/s, the largest wheel slip |wheel-centre velocity − r ω| over both wheels;
+    ``final_position_m``: () m, the axle's X at the end of the run, or at the fall.
+    """
+
     fell: Any  # () bool, fell or diverged (the run stopped)
     fall_time_s: Any  # () s, NaN-free: the duration if it never fell
     max_abs_pitch_deg: Any  # () deg
@@ -22,6 +31,8 @@ class Outcome(NamedTuple):
 
 
 def outcome(traj: Trajectory) -> Outcome:
+    """The :class:`Outcome` of a logged trajectory: its :func:`twipjax.sim.summarize` with the
+    pitch in degrees and a divergence counted as a fall."""
     s = summarize(traj)
     return Outcome(
         fell=s.fell | s.diverged,

@@ -45,6 +45,10 @@ from twipjax.control.controller import SwitchingParams
 
 
 class Variant(NamedTuple):
+    """A switch variant of the module docstring's table: ``switching``, the untuned
+    :class:`SwitchingParams` it starts from, and ``fields``, the names (of
+    :data:`twipjax.optimize.tuning.TUNABLE`) that the tuning pipeline tunes for it."""
+
     switching: SwitchingParams  # the untuned starting point
     fields: tuple  # what the tuning pipeline tunes (names of tuning.TUNABLE)
 
@@ -71,6 +75,16 @@ def variant(name: str) -> Variant:
 
 
 class SwitchingMetrics(NamedTuple):
+    """The chattering metrics of one run (module docstring defines each), all () arrays.
+
+    ``fell``, ``diverged`` (bool), ``max_abs_pitch`` (rad) and ``tracking_rms`` (m/s): the
+    :class:`twipjax.sim.Summary` of the run; ``switchings_per_s`` and ``gate_variation_per_s``
+    (1/s, per second alive); ``pitch_oscillation_rms`` (rad, band-passed pitch over the limiting
+    episode); ``limiting_episode_s`` (s, from the first to the last engaged period, 0 if the
+    limiter never engaged); ``slipped``, ``detected`` (bool) and ``detection_delay_s`` (s, the
+    slip onset to the first engaged period; the time left if never detected, 0 without slip).
+    """
+
     fell: Any  # () bool
     diverged: Any  # () bool
     max_abs_pitch: Any  # () rad

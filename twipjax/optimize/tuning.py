@@ -84,6 +84,15 @@ FLOOR = 1e-4
 
 
 class LossWeights(NamedTuple):
+    """The weights w of the loss's terms (module docstring's formula), one per term.
+
+    ``pitch`` (1/rad², on θ²), ``tracking`` (s²/m², on (V − V_ref)²), ``slip`` (s²/m², on the
+    mean wheel slip squared), ``effort`` (on (τ/τ_max)²), ``fall`` (on the fall barrier),
+    ``chatter`` (on the squared period-to-period torque jump over τ_max; 0, off, by default) and
+    ``yaw`` (s²/rad², on the yaw-rate error squared; no effect on the longitudinal plant). The
+    defaults make the terms comparable for a good controller.
+    """
+
     pitch: float = 1.0
     tracking: float = 1.0
     slip: float = 1.0
