@@ -20,17 +20,47 @@ def git_commit() -> str | None:
         return None
 
 
+def cpu_model() -> str:
+    """The CPU's model name from ``/proc/cpuinfo`` (Linux), else what ``platform`` knows."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def provenance() -> dict:
+    """Where a result came from: code (version, commit), machine (CPU model, cores, GPU model,
+    load), date (UTC) and the command that wrote it. Written into every result file; the docs
+    read each figure's provenance from here."""
+    import datetime
+    import os
+    import shlex
+    import sys
+
     import jax
 
+    gpus = [d.device_kind for d in jax.devices() if d.platform == "gpu"]
+    try:
+        load = [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        load = None
     return {
         "twipjax_version": twipjax.__version__,
         "git_commit": git_commit(),
+        "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "command": shlex.join(["python", *sys.argv]),
         "jax_version": jax.__version__,
         "backend": jax.default_backend(),
         "python": platform.python_version(),
         "machine": platform.machine(),
         "processor": platform.processor() or platform.machine(),
+        "cpu": cpu_model(),
+        "cores": os.cpu_count(),
+        "gpu": gpus[0] if gpus else None,
+        "load_average_1_5_15": load,
     }
 
 

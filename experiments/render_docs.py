@@ -1,0 +1,465 @@
+"""Render the docs' generated blocks from the committed result files.
+
+    python experiments/render_docs.py            # rewrite every generated block in place
+    python experiments/render_docs.py --check    # exit 1, naming each stale block, if any differs
+
+A generated block is the text between ``<!-- BEGIN GENERATED name -->`` and
+``<!-- END GENERATED name -->`` in ``README.md`` or a page under ``docs/``. ``name`` picks a
+renderer of ``RENDERERS`` (``kind`` or ``kind:argument``), which reads committed JSON only:
+``experiments/results/<study>/*.json`` and ``benchmarks/*.json``. Nothing here simulates, so a
+re-render is instant and a number changed in a result file changes the page (the test suite runs
+``--check``). Provenance (commit, date, machine, command) is read from each file's
+``provenance`` field; a field a file does not record is printed as "not recorded". A figure that
+was never measured (no result file) is printed as "not measured".
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "experiments" / "results"
+BENCHMARKS = ROOT / "benchmarks"
+
+BLOCK = re.compile(r"(<!-- BEGIN GENERATED (?P<name>[\w:./-]+) -->\n)(?P<body>.*?)"
+                   r"(<!-- END GENERATED (?P=name) -->)", re.S)
+"""A generated block: its opening marker, body and closing marker (same name)."""
+
+STUDY_FILES = {
+    "linear_analysis": ["linear_analysis/linear_analysis.json"],
+    "reproduce_paper": ["reproduce_paper/outcomes.json"],
+    "sensor_tolerance": ["sensor_tolerance/tolerance.json"],
+    "monte_carlo": ["monte_carlo/summary.json"],
+    "tune": ["tune/summary.json", "tune/heldout_paper/summary.json",
+             "tune/heldout_frozen_default/summary.json"],
+    "tune_full": ["tune_full/summary.json", "yaw_gains_heldout/summary.json"],
+    "chattering": ["chattering/results.json"],
+    "adaptive_threshold": ["adaptive_threshold/results.json"],
+    "worst_case": ["worst_case/results.json"],
+    "monte_carlo_paper_ice": ["monte_carlo_paper_ice/acceleration/summary.json",
+                              "monte_carlo_paper_ice/deceleration/summary.json"],
+}
+"""The committed result files of each study, relative to ``experiments/results/``."""
+
+CONTROLLERS = ("pid", "mtte", "proposed")
+SCENARIOS = ("acceleration", "deceleration", "step_down", "solo_wheel")
+PAPER_OUTCOME = {"acceleration": "falls / falls / upright", "deceleration": "falls / falls / upright",
+                 "step_down": "large pitch / – / smallest pitch", "solo_wheel": "falls / falls / upright"}
+"""What the paper reports for each scenario (pid / mtte / proposed), from its §4."""
+
+
+def load(path: Path) -> dict:
+    """A committed JSON document (``ValueError`` naming the file if it is not a JSON object)."""
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: {e}") from e
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: not a JSON object")
+    return doc
+
+
+def sci(x: float | None, digits: int = 3) -> str:
+    """``x`` in the docs' scientific notation (``3.15e7``), or "–" for a missing value."""
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "–"
+    mantissa, exponent = f"{x:.{digits - 1}e}".split("e")
+    return f"{mantissa}e{int(exponent)}"
+
+
+def fixed(x: float | None, decimals: int) -> str:
+    """``x`` with ``decimals`` decimals, or "–" for a missing value."""
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "–"
+    return f"{x:.{decimals}f}"
+
+
+def grouped(n: int) -> str:
+    """An integer with thin groups of three digits ("1 048 576")."""
+    return f"{n:,}".replace(",", " ")
+
+
+def machine_of(doc: dict) -> str:
+    """The machine a result file was measured on, from its provenance (and a benchmark's
+    ``machine`` field): the GPU's model name on a GPU run, else the CPU's model and cores."""
+    prov = doc.get("provenance", {})
+    mach = doc.get("machine", {}) if isinstance(doc.get("machine"), dict) else {}
+    gpu = mach.get("gpu") or prov.get("gpu")
+    if gpu:
+        return gpu
+    cpu = mach.get("cpu") or prov.get("cpu")
+    cores = mach.get("cores") or prov.get("cores")
+    if cpu and cpu != prov.get("machine"):
+        return f"{cpu}, {cores} cores" if cores else cpu
+    cores = f"{cores}-core " if cores else ""
+    return f"{cores}{prov.get('backend', 'cpu').upper()} (model not recorded)"
+
+
+def provenance_cells(doc: dict) -> tuple[str, str, str, str]:
+    """(commit, date, machine, command) of a result file, "not recorded" where it has none."""
+    prov = doc.get("provenance", {})
+    commit = prov.get("git_commit")
+    date = prov.get("date_utc")
+    command = prov.get("command")
+    return (f"`{commit[:7]}`" if commit else "not recorded",
+            date[:10] if date else "not recorded",
+            machine_of(doc),
+            f"`{command}`" if command else "not recorded")
+
+
+def render_provenance(study: str) -> str:
+    """A table of where each committed result file of ``study`` came from."""
+    if study not in STUDY_FILES:
+        raise ValueError(f"unknown study {study!r}; known: {sorted(STUDY_FILES)}")
+    lines = ["| result file | commit | date (UTC) | machine | command |", "|---|---|---|---|---|"]
+    for rel in STUDY_FILES[study]:
+        doc = load(RESULTS / rel)
+        commit, date, mach, command = provenance_cells(doc)
+        lines.append(f"| `experiments/results/{rel}` | {commit} | {date} | {mach} | {command} |")
+    return "\n".join(lines)
+
+
+def survival_cell(cell: dict, bold: bool = False) -> str:
+    """A survival rate with its Wilson 95 % interval, "0.781 [0.61, 0.89]"."""
+    lo, hi = cell["survival_ci95"]
+    rate = f"{cell['survival']:.3f}"
+    return f"{'**' + rate + '**' if bold else rate} [{lo:.2f}, {hi:.2f}]"
+
+
+def render_realistic_matrix(_: str = "") -> str:
+    """The paper's 4 × 3 matrix under realistic sensors, from ``outcomes.json["realistic"]``."""
+    doc = load(RESULTS / "reproduce_paper" / "outcomes.json")
+    cells = {(c["scenario"], c["controller"]): c for c in doc["realistic"]}
+    trials = {c["trials"] for c in doc["realistic"]}
+    lines = ["| scenario | pid | mtte | proposed | paper (pid / mtte / proposed) |",
+             "|---|---|---|---|---|"]
+    for s in SCENARIOS:
+        best = max(cells[(s, c)]["survival"] for c in CONTROLLERS)
+        row = [survival_cell(cells[(s, c)], bold=cells[(s, c)]["survival"] == best and best > 0
+                             and sum(cells[(s, k)]["survival"] == best for k in CONTROLLERS) == 1)
+               for c in CONTROLLERS]
+        lines.append(f"| {s} | {' | '.join(row)} | {PAPER_OUTCOME[s]} |")
+    lines.append("")
+    lines.append(f"Survival of {'/'.join(str(t) for t in sorted(trials))} seeded trials per cell, "
+                 "Wilson 95 % intervals.")
+    return "\n".join(lines)
+
+
+def render_paper_outcomes(_: str = "") -> str:
+    """One line per scenario: who falls with ideal sensors, and whether the paper says so."""
+    doc = load(RESULTS / "reproduce_paper" / "outcomes.json")
+    runs = {(r["scenario"], r["controller"]): r for r in doc["results"]}
+    lines = ["| scenario | pid | mtte | proposed |", "|---|---|---|---|"]
+    mark = {True: " ✓", False: " ✗", None: ""}
+    for s in SCENARIOS:
+        cells = []
+        for c in CONTROLLERS:
+            r = runs[(s, c)]
+            cells.append((f"falls ({r['fall_time_s']:.2f} s)" if r["fell"] else
+                          f"upright ({r['max_abs_pitch_deg']:.1f}°)") + mark[r["agrees_with_paper"]])
+        lines.append(f"| {s} | {' | '.join(cells)} |")
+    judged = [r["agrees_with_paper"] for r in doc["results"] if r["agrees_with_paper"] is not None]
+    lines += ["", f"✓ / ✗: the same / the opposite fall outcome as the paper reports "
+              f"({sum(judged)} of {len(judged)} cells with a fall verdict agree); max |θ| in "
+              "brackets."]
+    return "\n".join(lines)
+
+
+def wilson_cell(summary: dict, bold: bool = False) -> str:
+    """A Monte-Carlo controller summary as "0.915 [0.901, 0.926]" (Wilson 95 %)."""
+    lo, hi = summary["survival_wilson95"]
+    rate = f"{summary['survival_rate']:.3f}"
+    return f"{'**' + rate + '**' if bold else rate} [{lo:.3f}, {hi:.3f}]"
+
+
+def render_paper_ice(_: str = "") -> str:
+    """Survival on the paper's ice under uncertainty, one row per scenario profile."""
+    lines = ["| scenario | samples | pid | mtte | proposed |", "|---|---|---|---|---|"]
+    for scenario in ("acceleration", "deceleration"):
+        doc = load(RESULTS / "monte_carlo_paper_ice" / scenario / "summary.json")
+        ctrl = doc["controllers"]
+        best = max(ctrl[c]["survival_rate"] for c in CONTROLLERS)
+        cells = [wilson_cell(ctrl[c], bold=ctrl[c]["survival_rate"] == best) for c in CONTROLLERS]
+        lines.append(f"| {doc['config']['scenario']} | {grouped(doc['samples'])} | {' | '.join(cells)} |")
+    lines += ["", "Survival with Wilson 95 % intervals."]
+    return "\n".join(lines)
+
+
+def render_mc_summary(study: str) -> str:
+    """A Monte-Carlo ``summary.json``'s per-controller table (survival, quantiles) and its run."""
+    if study not in STUDY_FILES:
+        raise ValueError(f"unknown study {study!r}; known: {sorted(STUDY_FILES)}")
+    doc = load(RESULTS / STUDY_FILES[study][0])
+    cfg = doc["config"]
+    lines = [f"{grouped(doc['samples'])} samples ({grouped(doc['simulated_samples'])} simulated), "
+             f"scenario `{cfg['scenario']}`, {cfg['plant']} plant, {cfg['dtype']}, "
+             f"{cfg['duration_s']:g} s, seed {cfg['seed']}; {sci(doc['env_steps_per_s'])} env-steps/s "
+             f"in {doc['wall_time_s']:.0f} s on {machine_of(doc)} (chunks of "
+             f"{grouped(doc['chunk_size'])}, peak host memory {doc['peak_host_rss_mb']:.0f} MB).", "",
+             "| controller | survived | survival [Wilson 95 %] | max \\|θ\\| q50 / q95 (deg) | "
+             "max slip q95 (m/s) | tracking RMS q50 (m/s) | diverged |",
+             "|---|---|---|---|---|---|---|"]
+    best = max(v["survival_rate"] for v in doc["controllers"].values())
+    for name, c in doc["controllers"].items():
+        pitch = c["max_abs_pitch_deg"]
+        lines.append(f"| {name} | {grouped(c['survived'])} | {wilson_cell(c, c['survival_rate'] == best)} | "
+                     f"{pitch['q50']:.2f} / {pitch['q95']:.1f} | {c['max_slip_mps']['q95']:.2f} | "
+                     f"{c['tracking_rms_mps']['q50']:.3f} | {c['diverged']} |")
+    return "\n".join(lines)
+
+
+def render_readme_results(_: str = "") -> str:
+    """The README's table of headline results, one row per study, each linked to its page."""
+    out = load(RESULTS / "reproduce_paper" / "outcomes.json")
+    real = {(c["scenario"], c["controller"]): c for c in out["realistic"]}
+    runs = {(r["scenario"], r["controller"]): r for r in out["results"]}
+    judged = [r["agrees_with_paper"] for r in out["results"] if r["agrees_with_paper"] is not None]
+    mc = load(RESULTS / "monte_carlo" / "summary.json")
+    surv = {c: mc["controllers"][c]["survival_rate"] for c in CONTROLLERS}
+    tune = load(RESULTS / "tune" / "summary.json")
+    held = tune["held_out"]
+    tol = load(RESULTS / "sensor_tolerance" / "tolerance.json")
+    cliff = tol["cliffs"]["encoder_cpr"]["mtte"]["interpolated"]
+    lin = load(RESULTS / "linear_analysis" / "linear_analysis.json")
+    stable = {tuple(r["signs"]): r["fraction_stable"] for r in lin["sign_patterns"]}
+    only_negative = all(v == 0.0 for k, v in stable.items() if k != (-1, -1, -1, -1))
+    rows = [
+        ("Linear analysis (§2.2)", "docs/guide/linear.md",
+         f"stable only with all four gains negative: {'yes' if only_negative else 'no'} "
+         f"({lin['sign_pattern_samples']:,} magnitudes per sign pattern); "
+         f"step-response undershoot {lin['velocity_undershoot_mps']:.3f} m/s".replace(",", " ")),
+        ("Paper's four scenarios, ideal sensors (§4)", "docs/guide/reproduction.md",
+         f"{sum(judged)} of {len(judged)} fall verdicts as the paper reports; pid falls on acceleration ice at "
+         f"{runs[('acceleration', 'pid')]['fall_time_s']:.2f} s"),
+        ("The same, realistic sensors", "docs/guide/reproduction.md#the-papers-matrix-under-realistic-sensors",
+         "proposed survives " + ", ".join(
+             f"{s} {real[(s, 'proposed')]['survival']:.3f}" for s in SCENARIOS)),
+        ("Sensor tolerance", "docs/guide/sensing.md#sensor-tolerance",
+         f"encoder resolution decides mtte (cliff {cliff:,.0f} counts/rev)".replace(",", " ")),
+        (f"Monte-Carlo, {grouped(mc['samples'])} random surfaces", "docs/guide/monte_carlo.md",
+         "survival " + " / ".join(f"{c} {surv[c]:.3f}" for c in CONTROLLERS)),
+        ("Gradient tuning, held out", "docs/guide/tuning.md",
+         f"tuned {held['tuned']['survival_rate']:.3f} against the paper's "
+         f"{held['paper']['survival_rate']:.3f} ({grouped(held['paper']['samples'])} surfaces)"),
+    ]
+    lines = ["| study | result | page |", "|---|---|---|"]
+    for name, page, result in rows:
+        lines.append(f"| {name} | {result} | [{page.split('/')[-1].split('#')[0]}]({page}) |")
+    return "\n".join(lines)
+
+
+# --- benchmarks -------------------------------------------------------------------------------
+
+BENCHMARK_FILES = {
+    "cpu": ("benchmark_cpu.json", "benchmark_cpu_unroll4.json"),
+    "gpu": ("benchmark_gpu.json", "benchmark_gpu_unroll16.json"),
+}
+"""The committed ``benchmark.py`` outputs, per device family (the plain run, then the unrolled)."""
+
+
+def bench_docs(family: str) -> list[tuple[str, dict]]:
+    """``(file name, document)`` of the committed benchmark runs of ``family`` that exist."""
+    return [(name, load(BENCHMARKS / name)) for name in BENCHMARK_FILES[family]
+            if (BENCHMARKS / name).exists()]
+
+
+def render_bench_runs(family: str) -> str:
+    """Where each benchmark run of ``family`` was measured (or "not measured")."""
+    docs = bench_docs(family)
+    if not docs:
+        return f"{family.upper()}: not measured."
+    lines = ["| file | device | date (UTC) | commit | load (1 min) | command |", "|---|---|---|---|---|---|"]
+    for name, doc in docs:
+        commit, date, mach, command = provenance_cells(doc)
+        load1 = (doc.get("provenance", {}).get("load_average_1_5_15") or [None])[0]
+        lines.append(f"| `benchmarks/{name}` | {mach} | {date} | {commit} | "
+                     f"{fixed(load1, 1)} | {command} |")
+    return "\n".join(lines)
+
+
+def render_bench_closed_loop(family: str) -> str:
+    """Closed-loop throughput rows of ``family``'s runs (every plant, batch and unroll)."""
+    docs = bench_docs(family)
+    if not docs:
+        return "not measured"
+    lines = ["| device | closed loop | batch | unroll | env-steps/s | compile + first (s) | "
+             "flops / env-step | bytes / env-step |", "|---|---|---|---|---|---|---|---|"]
+    label = {"longitudinal": "analytic longitudinal", "full": "analytic full", "mjx": "MJX"}
+    for _, doc in docs:
+        mach = machine_of(doc)
+        for key in ("analytic_longitudinal", "analytic_full", "mjx"):
+            rows = doc.get(key)
+            if not isinstance(rows, list):
+                continue
+            best = max((r["env_steps_per_s"] for r in rows), default=None)
+            for r in rows:
+                rate = sci(r["env_steps_per_s"])
+                if r["env_steps_per_s"] == best:
+                    rate = f"**{rate}**"
+                flops = r.get("flops_per_env_step")
+                nbytes = r.get("bytes_per_env_step")
+                lines.append(f"| {mach} | {label[r['plant']]} | {grouped(r['batch'])} | {r['unroll']} | "
+                             f"{rate} | {fixed(r['compile_and_first_s'], 1)} | "
+                             f"{grouped(round(flops)) if flops else '–'} | "
+                             f"{grouped(round(nbytes)) if nbytes else '–'} |")
+    return "\n".join(lines)
+
+
+def render_bench_gradient(family: str) -> str:
+    """Gradient cost rows (``value_and_grad`` time over forward time) of ``family``'s runs."""
+    docs = bench_docs(family)
+    if not docs:
+        return "not measured"
+    lines = ["| device | plant | batch | remat | forward env-steps/s | value_and_grad env-steps/s | "
+             "gradient / forward time |", "|---|---|---|---|---|---|---|"]
+    n = 0
+    for _, doc in docs:
+        mach = machine_of(doc)
+        for g in (doc.get("gradient_batches") or []) + (doc.get("gradient_full") or []):
+            n += 1
+            lines.append(f"| {mach} | {g['plant']} | {grouped(g['batch'])} | {'yes' if g['remat'] else 'no'} | "
+                         f"{sci(g['forward_env_steps_per_s'])} | {sci(g['grad_env_steps_per_s'])} | "
+                         f"{g['grad_over_forward_time']:.2f}× |")
+    return "\n".join(lines) if n else "not measured"
+
+
+def render_bench_other(family: str) -> str:
+    """Native MuJoCo, controller latency, tuning cost and the ratios of ``family``'s plain run."""
+    docs = [d for d in bench_docs(family) if d[0] == BENCHMARK_FILES[family][0]]
+    if not docs:
+        return "not measured"
+    _, doc = docs[0]
+    native = doc.get("native_mujoco", {})
+    lat = doc.get("frozen_latency", {})
+    ratios = doc.get("ratios", {})
+    tun = doc.get("tuning_to_fixed_loss")
+    lines = [f"Measured on {machine_of(doc)}.", "", "| figure | value |", "|---|---|"]
+    if "mj_step_steps_per_s" in native:
+        lines.append(f"| native MuJoCo `mj_step` alone, 1 env | {sci(native['mj_step_steps_per_s'])} steps/s |")
+        lines.append(f"| native MuJoCo + `FrozenController` in the loop (1 kHz) | "
+                     f"{sci(native['with_frozen_controller_steps_per_s'])} steps/s |")
+    else:
+        lines.append(f"| native MuJoCo | not measured ({native.get('skipped', 'absent')}) |")
+    if lat.get("python_us_per_step") is not None:
+        lines.append(f"| `FrozenController.step` (CPython) | {lat['python_us_per_step']:.1f} µs |")
+    lines.append("| C `twip_step` | " + (f"{lat['c_ns_per_step']:.0f} ns |" if lat.get("c_ns_per_step")
+                                          else "not measured (no C compiler) |"))
+    if isinstance(tun, dict) and "gradient" in tun:
+        for key, name in (("gradient", "gradient (smooth loss, Adam)"), ("cma_es", "CMA-ES (exact loss)")):
+            at = tun[key]["at"]
+            lines.append(f"| tuning to {tun['target_fraction_of_paper_loss']:g} × the paper's loss, {name} | "
+                         + (f"{sci(at['env_steps'])} env-steps, {at['wall_s']:.1f} s |" if at
+                            else "not reached |"))
+    names = {"analytic_longitudinal_over_mjx": "analytic longitudinal / MJX",
+             "analytic_full_over_mjx": "analytic full / MJX",
+             "analytic_longitudinal_over_full": "analytic longitudinal / analytic full",
+             "analytic_longitudinal_over_native_mujoco": "analytic longitudinal / native MuJoCo",
+             "grad_over_forward_time_per_env_step": "gradient / forward time (longitudinal, first batch)",
+             "python_over_c_latency": "Python / C controller latency"}
+    for key, name in names.items():
+        v = ratios.get(key)
+        if v is not None:
+            lines.append(f"| ratio: {name} | {v:.3g} |")
+    return "\n".join(lines)
+
+
+TUNING_FILES = {"cpu": "tuning_cpu.json", "gpu": "tuning_gpu.json"}
+"""The committed ``tuning_benchmark.py`` outputs, per device family."""
+
+
+def render_tuning(family: str) -> str:
+    """The tuning benchmark's medians over seeds (``tuning_benchmark.py``'s table) and checks."""
+    path = BENCHMARKS / TUNING_FILES[family]
+    if not path.exists():
+        return f"{family.upper()}: not measured."
+    doc = load(path)
+    commit, date, mach, command = provenance_cells(doc)
+    cfg = doc["config"]
+    lines = [f"`benchmarks/{path.name}`: {mach}, {date}, commit {commit}; command {command}. "
+             f"{cfg['plant']} plant, {cfg['horizon_periods']}-period rollouts, {cfg['rows']} rows of "
+             f"{cfg['batch']} examples per call, ES population {cfg['popsize']}, "
+             f"{cfg['heldout_examples']} held-out examples, {cfg['budget_s']:g} s of wall time per run.",
+             "",
+             f"Paper controller: held-out exact loss {doc['paper_heldout_exact_loss']:.6f} "
+             f"(survival {doc['paper_heldout_survival']:.3f}); target {doc['target_loss']:.6f}.",
+             "",
+             "| n | method | family | reached | env-steps to target | wall to target (s) | "
+             "held-out loss at budget | survival at budget |", "|---|---|---|---|---|---|---|---|"]
+    for g in doc["groups"]:
+        env = g["median_env_steps_to_target"]
+        wall = g["median_wall_s_to_target"]
+        lines.append(f"| {g['n_params']} | {g['method']} | {g['family']} | {g['reached']}/{g['seeds']} | "
+                     f"{'not reached' if env is None else sci(env)} | "
+                     f"{'not reached' if wall is None else f'{wall:.2f}'} | "
+                     f"{g['median_heldout_exact_loss']:.4g} | {g['median_heldout_survival']:.3f} |")
+    lines += ["", "| n | best gradient method at budget | best ES at budget | gradient no worse at budget |",
+              "|---|---|---|---|"]
+    for n, c in doc["checks"].items():
+        gm, gl = c["best_gradient_loss_at_budget"]
+        em, el = c["best_es_loss_at_budget"]
+        lines.append(f"| {n} | {gm} {gl:.4g} | {em} {el:.4g} | {'yes' if c['gradient_no_worse_at_budget'] else 'no'} |")
+    return "\n".join(lines)
+
+
+RENDERERS = {
+    "provenance": render_provenance,
+    "realistic_matrix": render_realistic_matrix,
+    "paper_outcomes": render_paper_outcomes,
+    "readme_results": render_readme_results,
+    "paper_ice": render_paper_ice,
+    "mc_summary": render_mc_summary,
+    "bench_runs": render_bench_runs,
+    "bench_closed_loop": render_bench_closed_loop,
+    "bench_gradient": render_bench_gradient,
+    "bench_other": render_bench_other,
+    "tuning": render_tuning,
+}
+"""Renderer of each block kind; a block ``kind:argument`` calls ``RENDERERS[kind](argument)``."""
+
+
+def render_block(name: str) -> str:
+    """The body of the generated block ``name`` (``ValueError`` for an unknown kind)."""
+    kind, _, arg = name.partition(":")
+    if kind not in RENDERERS:
+        raise ValueError(f"unknown generated block {name!r}; known kinds: {sorted(RENDERERS)}")
+    return RENDERERS[kind](arg).rstrip("\n") + "\n"
+
+
+def render_text(text: str) -> str:
+    """``text`` with every generated block re-rendered."""
+    return BLOCK.sub(lambda m: m.group(1) + render_block(m.group("name")) + m.group(4), text)
+
+
+def pages() -> list[Path]:
+    """Every page that may hold generated blocks: the README and the docs."""
+    return [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--check", action="store_true", help="report stale blocks, change nothing")
+    args = ap.parse_args(argv)
+    stale = []
+    for page in pages():
+        text = page.read_text()
+        new = render_text(text)
+        if new == text:
+            continue
+        names = [m.group("name") for m, n in zip(BLOCK.finditer(text), BLOCK.finditer(new))
+                 if m.group("body") != n.group("body")]
+        stale += [f"{page.relative_to(ROOT)}: {n}" for n in names]
+        if not args.check:
+            page.write_text(new)
+    if stale:
+        print(("stale generated blocks (run python experiments/render_docs.py):\n  " if args.check
+               else "re-rendered:\n  ") + "\n  ".join(stale))
+    return 1 if (stale and args.check) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
