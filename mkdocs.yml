@@ -3,6 +3,8 @@ site_description: Differentiable, batched simulation and anti-slip control of tw
 repo_name: twipjax
 strict: true
 docs_dir: docs
+exclude_docs: |
+  hooks.py
 theme:
   name: material
   features:

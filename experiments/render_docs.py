@@ -112,15 +112,37 @@ def provenance_cells(doc: dict) -> tuple[str, str, str, str]:
             f"`{command}`" if command else "not recorded")
 
 
+WALL_TIME_KEYS = ("wall_time_s", "training_wall_time_s")
+"""Keys of a result file's total wall time, in order of preference."""
+
+
+def wall_time(doc: dict) -> str:
+    """A result file's wall time ("579 s"), the reproduction's two stages summed, or "–"."""
+    for key in WALL_TIME_KEYS:
+        if isinstance(doc.get(key), (int, float)):
+            return f"{doc[key]:.0f} s"
+    stages = [doc.get(k) for k in ("simulation_wall_time_s", "realistic_wall_time_s")]
+    if all(isinstance(v, (int, float)) for v in stages):
+        return f"{sum(stages):.0f} s"
+    return "–"
+
+
 def render_provenance(study: str) -> str:
     """A table of where each committed result file of ``study`` came from."""
     if study not in STUDY_FILES:
         raise ValueError(f"unknown study {study!r}; known: {sorted(STUDY_FILES)}")
-    lines = ["| result file | commit | date (UTC) | machine | command |", "|---|---|---|---|---|"]
+    lines = ["| result file | commit | date (UTC) | machine | wall time | command |",
+             "|---|---|---|---|---|---|"]
     for rel in STUDY_FILES[study]:
         doc = load(RESULTS / rel)
         commit, date, mach, command = provenance_cells(doc)
-        lines.append(f"| `experiments/results/{rel}` | {commit} | {date} | {mach} | {command} |")
+        load1 = (doc.get("provenance", {}).get("load_average_1_5_15") or [None])[0]
+        if load1 is not None:
+            mach += f", load {load1:.1f}"
+        if doc.get("provenance", {}).get("machine_note"):
+            mach += f"; {doc['provenance']['machine_note'].split(', as recorded')[0]}"
+        lines.append(f"| `experiments/results/{rel}` | {commit} | {date} | {mach} | {wall_time(doc)} | "
+                     f"{command} |")
     return "\n".join(lines)
 
 
