@@ -1,8 +1,9 @@
-"""The committed results the README quotes, and the ``--check`` mode that regenerates them.
+"""The committed results the docs quote, and the ``--check`` mode that regenerates them.
 
-Each study's script writes a small JSON of the figures the README prints; the copy committed
-under ``experiments/results/<study>/`` is what ``tests/test_readme_numbers.py`` compares the
-README with. ``--check`` re-runs a study and compares its fresh JSON with the committed one:
+Each study's script writes a small JSON of the figures the docs print; the copy committed
+under ``experiments/results/<study>/`` is what ``tests/test_docs_numbers.py`` and
+``experiments/render_docs.py`` compare and render the docs with. ``--check`` re-runs a study
+and compares its fresh JSON with the committed one:
 every key, every boolean and integer exactly, every float to ``RTOL`` (the runs are
 bit-reproducible on one machine and code; the tolerance only absorbs another CPU's last bits),
 except the keys in ``VOLATILE`` (timings, memory, provenance), which measure the machine rather

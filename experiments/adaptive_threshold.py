@@ -12,7 +12,7 @@ gradient with the tuning pipeline; the best *fixed* η* is the ``plain`` variant
 same pipeline with the same budget. Both are frozen and compared with the exact law on held-out
 Monte-Carlo surfaces (seed + 1000), plus survival against μ_k on the paper's acceleration and
 deceleration layouts (full model). Outputs as ``experiments/chattering.py``, plus
-``DIR/survival_vs_mu.png`` and ``DIR/adaptive_signals.png``. The README's figures are
+``DIR/survival_vs_mu.png`` and ``DIR/adaptive_signals.png``. The docs' figures are
 ``experiments/results/adaptive_threshold/results.json`` (this command's defaults); ``--check``
 re-runs and compares with it.
 """

@@ -13,7 +13,7 @@ switchings per second, band-passed pitch RMS over the limiting episode and detec
 the slip onset (:mod:`twipjax.optimize.switching`). Writes ``DIR/results.json``, ``DIR/table.md``,
 ``DIR/traces.png``, ``DIR/metrics.png`` and one frozen JSON per tuned variant
 (``DIR/variants/``). Rerunning the same command resumes after the last tuned variant.
-The README's figures are ``experiments/results/chattering/results.json`` (this command's
+The docs' figures are ``experiments/results/chattering/results.json`` (this command's
 defaults); ``--check`` re-runs and compares with it (exit 1 on a difference).
 """
 

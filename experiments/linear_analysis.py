@@ -4,7 +4,7 @@
 
 Writes ``DIR/linear_analysis.json`` (coefficients, transfer functions, closed-loop poles, the
 Fig. 3 undershoot and lean, the stability of every gain sign pattern) and
-``DIR/fig3_step_response.png``. The README's figures are
+``DIR/fig3_step_response.png``. The docs' figures are
 ``experiments/results/linear_analysis/linear_analysis.json``, written by
 ``--out experiments/results/linear_analysis --no-figures``; ``--check`` compares a fresh run with
 it (exit 1 on a difference).

@@ -256,9 +256,10 @@ def render_readme_results(_: str = "") -> str:
          f"({lin['sign_pattern_samples']:,} magnitudes per sign pattern); "
          f"step-response undershoot {lin['velocity_undershoot_mps']:.3f} m/s".replace(",", " ")),
         ("Paper's four scenarios, ideal sensors (§4)", "docs/guide/reproduction.md",
-         f"{sum(judged)} of {len(judged)} fall verdicts as the paper reports; pid falls on acceleration ice at "
-         f"{runs[('acceleration', 'pid')]['fall_time_s']:.2f} s"),
-        ("The same, realistic sensors", "docs/guide/reproduction.md#the-papers-matrix-under-realistic-sensors",
+         f"{sum(judged)} of {len(judged)} fall verdicts as the paper reports; pid falls on "
+         f"acceleration ice at {runs[('acceleration', 'pid')]['fall_time_s']:.2f} s"),
+        ("The same, realistic sensors",
+         "docs/guide/reproduction.md#the-papers-matrix-under-realistic-sensors",
          "proposed survives " + ", ".join(
              f"{s} {real[(s, 'proposed')]['survival']:.3f}" for s in SCENARIOS)),
         ("Sensor tolerance", "docs/guide/sensing.md#sensor-tolerance",
@@ -344,7 +345,8 @@ def render_bench_gradient(family: str) -> str:
         mach = machine_of(doc)
         for g in (doc.get("gradient_batches") or []) + (doc.get("gradient_full") or []):
             n += 1
-            lines.append(f"| {mach} | {g['plant']} | {grouped(g['batch'])} | {'yes' if g['remat'] else 'no'} | "
+            remat = "yes" if g["remat"] else "no"
+            lines.append(f"| {mach} | {g['plant']} | {grouped(g['batch'])} | {remat} | "
                          f"{sci(g['forward_env_steps_per_s'])} | {sci(g['grad_env_steps_per_s'])} | "
                          f"{g['grad_over_forward_time']:.2f}× |")
     return "\n".join(lines) if n else "not measured"
@@ -362,7 +364,8 @@ def render_bench_other(family: str) -> str:
     tun = doc.get("tuning_to_fixed_loss")
     lines = [f"Measured on {machine_of(doc)}.", "", "| figure | value |", "|---|---|"]
     if "mj_step_steps_per_s" in native:
-        lines.append(f"| native MuJoCo `mj_step` alone, 1 env | {sci(native['mj_step_steps_per_s'])} steps/s |")
+        lines.append(f"| native MuJoCo `mj_step` alone, 1 env | "
+                     f"{sci(native['mj_step_steps_per_s'])} steps/s |")
         lines.append(f"| native MuJoCo + `FrozenController` in the loop (1 kHz) | "
                      f"{sci(native['with_frozen_controller_steps_per_s'])} steps/s |")
     else:
@@ -424,7 +427,8 @@ def render_tuning(family: str) -> str:
     for n, c in doc["checks"].items():
         gm, gl = c["best_gradient_loss_at_budget"]
         em, el = c["best_es_loss_at_budget"]
-        lines.append(f"| {n} | {gm} {gl:.4g} | {em} {el:.4g} | {'yes' if c['gradient_no_worse_at_budget'] else 'no'} |")
+        no_worse = "yes" if c["gradient_no_worse_at_budget"] else "no"
+        lines.append(f"| {n} | {gm} {gl:.4g} | {em} {el:.4g} | {no_worse} |")
     return "\n".join(lines)
 
 

@@ -14,7 +14,7 @@
    evaluation — a gradient costs more, so this budget favours the adversary) and, separately, the
    same wall time, drawn uniformly from the box, exact law.
 
-Writes ``DIR/results.json``, ``DIR/table.md`` and ``DIR/worst_case.png``. The README's figures
+Writes ``DIR/results.json``, ``DIR/table.md`` and ``DIR/worst_case.png``. The docs' figures
 are ``experiments/results/worst_case/results.json`` (``--starts 12 --steps 20``); ``--check``
 re-runs and compares with it, all but the random search at equal wall time, which depends on the
 machine's speed.

@@ -1,12 +1,11 @@
-"""The README's result tables and quoted figures match the committed results they came from.
+"""The docs' hand-written result tables and quoted figures match the committed results.
 
-Each checked table is found by its header line, each quoted figure by the words around it, and
-compared with a committed JSON under ``experiments/results/`` at the precision the README prints
-(a changed number in either place fails). Regenerate the files with the commands the README gives
-next to each table (e.g. ``python experiments/reproduce_paper.py --out
-experiments/results/reproduce_paper --no-figures``; the studies' ``--check`` re-runs and compares)
-and this test says which cells went stale. Figures deliberately not checked are listed in
-``UNCHECKED`` with the reason.
+Tables rendered by ``experiments/render_docs.py`` are checked by ``tests/test_docs.py``; the rest
+of the figures in the guide pages are checked here. Each table is found by its header line, each
+quoted figure by the words around it on its page, and compared with a committed JSON under
+``experiments/results/`` at the precision the page prints (a changed number in either place
+fails). Regenerate the files with the commands of the contributing page (the studies' ``--check``
+re-runs and compares) and this test says which cells went stale.
 """
 
 import json
@@ -14,7 +13,11 @@ import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-README = (ROOT / "README.md").read_text()
+GUIDE = ROOT / "docs" / "guide"
+PAGES = {p.stem: p.read_text() for p in sorted(GUIDE.glob("*.md"))}
+"""The guide pages by name (``docs/guide/<name>.md``)."""
+README = "\n".join(PAGES.values())
+"""All guide pages, for finding a table by its header."""
 RESULTS = ROOT / "experiments" / "results"
 
 
@@ -33,10 +36,14 @@ def table_rows(header_start: str, after: str | None = None) -> list[list[str]]:
     return rows
 
 
-def section(heading: str) -> str:
-    """The README's text from the line ``heading`` to the next heading of the same level."""
+def section(page: str, heading: str | None = None) -> str:
+    """The text of the guide page ``page``, or of its section from the line ``heading`` to the
+    next heading of the same level."""
+    text = PAGES[page]
+    if heading is None:
+        return text
     level = heading.split(" ")[0] + " "
-    lines = README.splitlines()
+    lines = text.splitlines()
     start = lines.index(heading)
     end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith(level)), len(lines))
     return "\n".join(lines[start:end])
@@ -85,20 +92,6 @@ def test_paper_reproduction_table_matches_outcomes_json():
         assert matches(run["final_position_m"], final_x), (scenario, controller, final_x)
 
 
-def test_realistic_matrix_table_matches_outcomes_json():
-    doc = json.loads((RESULTS / "reproduce_paper" / "outcomes.json").read_text())
-    cells = {(c["scenario"], c["controller"]): c for c in doc["realistic"]}
-    rows = table_rows("| scenario | pid | mtte | proposed | paper (pid / mtte / proposed) |")
-    assert len(rows) == 4
-    for scenario, *per_controller, _paper in rows:
-        for controller, text in zip(("pid", "mtte", "proposed"), per_controller):
-            cell = cells[(scenario, controller)]
-            rate, lo, hi = re.fullmatch(r"\**([\d.]+)\** \[([\d.]+), ([\d.]+)\]", text).groups()
-            assert matches(cell["survival"], rate), (scenario, controller, text)
-            assert matches(cell["survival_ci95"][0], lo) and matches(cell["survival_ci95"][1], hi)
-            assert cell["trials"] == 32
-
-
 def test_sensor_tolerance_table_matches_tolerance_json():
     doc = json.loads((RESULTS / "sensor_tolerance" / "tolerance.json").read_text())
     cliffs = doc["cliffs"]
@@ -120,7 +113,7 @@ def test_sensor_tolerance_table_matches_tolerance_json():
 
 def test_linear_analysis_figures_match_linear_analysis_json():
     doc = json.loads((RESULTS / "linear_analysis" / "linear_analysis.json").read_text())
-    text = section("## Linear analysis (paper §2.2)")
+    text = section("linear")
     poles = sorted(doc["closed_loop_poles"])  # most negative first, as printed
     assert all(abs(imag) < 1e-12 for _, imag in poles)  # "all real"
     printed = quoted(text, r"closed-loop poles of our robot are {N}, {N}, {N} and {N} s⁻¹ \(all real\)")
@@ -189,7 +182,7 @@ def test_check_mode_reports_a_changed_figure_and_ignores_timings():
         f"{doc['stable_with_paper_gains']!r}"]
 
 
-BEYOND = "## Beyond the paper: chattering, an adaptive threshold, worst-case surfaces"
+BEYOND = "beyond"
 VARIANTS = ("plain", "hysteresis", "filtered", "blend")
 
 
@@ -252,14 +245,11 @@ def test_chattering_tables_match_results_json():
 
 def test_chattering_quoted_figures_match_results_json():
     doc = json.loads((RESULTS / "chattering" / "results.json").read_text())
-    text = section(BEYOND)
-    text = text[:text.index("**Friction-adaptive threshold**")]
+    text = section(BEYOND, "## One switch law, five variants")
     mc = doc["monte_carlo"]
     acc, rnd, ideal = mc["acceleration"], mc["random"], mc["acceleration, ideal sensors"]
     det = doc["paper_acceleration_ideal"]
     sw = {k: v["switchings_per_s_mean"] for k, v in acc.items()}
-    (wall,) = quoted(text, r"the command took {N} s there")
-    assert matches(doc["wall_time_s"], wall)
     assert all(v["detection_delay_ms_median"] == 0 for v in acc.values())  # "median 0 ms"
     lo, hi, *per = quoted(text, r"survival {N}–{N} for every variant, switchings/s {N} plain, {N} "
                                 r"hysteresis, {N} filtered, {N} blend, all tuned")
@@ -303,37 +293,19 @@ def test_chattering_quoted_figures_match_results_json():
     assert matches(min(rates), lo) and matches(max(rates), hi)
 
 
-UNCHECKED = {
-    "Monte-Carlo table, row 'one NVIDIA H200'": "a 10⁶-sample GPU run; its summary.json was never "
-    "committed (no JSON of it in the repository or BENCHMARKS.md); the figures are GPU-measured",
-    "the 10⁶-sample full-plant table and its paragraph": "GPU-measured (one H200), being "
-    "re-measured on the GPU by another helper; no committed JSON",
-    "Monte-Carlo section, the longitudinal 10⁶ figures quoted after the full-plant table": "the "
-    "same GPU run as the H200 row",
-}
-"""README figures this file deliberately does not check, and why (GPU-only runs without a
-committed summary)."""
-
-
-def test_monte_carlo_cpu_row_and_quoted_cliffs_match_committed_results():
-    text = section("## Monte-Carlo robustness studies")
+def test_monte_carlo_run_and_quoted_cliffs_match_committed_results():
+    text = section("monte_carlo")
     doc = json.loads((RESULTS / "monte_carlo" / "summary.json").read_text())
-    config = doc["config"]  # "float32, longitudinal plant, 8 s, the default random scenario"
+    config = doc["config"]  # "The default random scenario, longitudinal plant, float32, 8 s"
     assert (config["scenario"], config["seed"], config["dtype"], config["plant"],
             config["duration_s"]) == ("random", 0, "float32", "longitudinal", 8.0)
-    rows = table_rows("| machine | samples | wall time | env-steps/s | pid | mtte | proposed |")
-    assert [r[0].split(",")[0] for r in rows] == ["2-core CPU (Intel Xeon)", "one NVIDIA H200"]
-    machine, samples, wall, rate, *per = rows[0]  # rows[1]: UNCHECKED (GPU-measured)
-    assert matches(doc["chunk_size"], re.fullmatch(r".*, chunk (\d+)", machine).group(1))
-    assert doc["samples"] == int(samples) and doc["simulated_samples"] == int(samples)
-    seconds, rss = re.fullmatch(r"([\d.]+) s \(peak RSS ([\d.]+) MB\)", wall).groups()
-    assert matches(doc["wall_time_s"], seconds) and matches(doc["peak_host_rss_mb"], rss)
-    assert matches(doc["env_steps_per_s"], rate)
-    for name, cell in zip(("pid", "mtte", "proposed"), per):
-        c = doc["controllers"][name]
-        rate_, lo, hi = re.fullmatch(r"([\d.]+) \[([\d.]+), ([\d.]+)\]", cell).groups()
-        assert matches(c["survival_rate"], rate_), name
-        assert matches(c["survival_wilson95"][0], lo) and matches(c["survival_wilson95"][1], hi)
+    samples, chunk, seed = quoted(text, r"\(`--samples {N} --chunk-size\s+{N} --seed {N}`\)")
+    assert (doc["samples"], doc["chunk_size"], config["seed"]) == (int(samples), int(chunk), int(seed))
+    surv = {n: c["survival_rate"] for n, c in doc["controllers"].items()}
+    proposed, lo, hi = quoted(text, r"survives about {N} % of random surfaces against {N}–{N} %")
+    assert matches(100 * surv["proposed"], proposed)
+    assert matches(100 * min(surv["pid"], surv["mtte"]), lo)
+    assert matches(100 * max(surv["pid"], surv["mtte"]), hi)
     # the sampled noise ranges against the tolerance table's mtte cliffs (tolerance.json)
     cliffs = json.loads((RESULTS / "sensor_tolerance" / "tolerance.json").read_text())["cliffs"]
     pitch, gyro, cpr = quoted(text, r"sensor-tolerance table \(mtte: {N} mrad, {N} rad/s, {N} "
@@ -348,10 +320,6 @@ def test_monte_carlo_cpu_row_and_quoted_cliffs_match_committed_results():
     assert d.gyro_noise[1] >= 2 * cliffs["gyro_noise"]["mtte"]["interpolated"]
     assert d.encoder_cpr[0] <= cliffs["encoder_cpr"]["mtte"]["interpolated"] / 2
 
-
-UNCHECKED["Gradient tuning, the --estimator-gradients on run (0.173, 0.974, 3.9·10¹⁸, 70.6)"] = (
-    "a second default-length run measured in an earlier session, before the computed inertias; "
-    "not re-run (25 min of the shared CPU), and the README says so")
 
 GAINS = re.compile(r"\[(−?[\d.]+), (−?[\d.]+), (−?[\d.]+), (−?[\d.]+)\]")
 
@@ -395,7 +363,7 @@ def test_tuning_table_and_figures_match_tune_summary_json():
     assert {k: alone["config"][k] for k in ("seed", "samples", "duration_s")} == \
         {k: held["config"][k] for k in ("seed", "samples", "duration_s")}
     a = alone["controllers"]["proposed"]
-    text = section("## Gradient tuning of the gains, η* and α")
+    text = section("tuning")
     printed = quoted(text, r"gives the paper's law {N} \[{N}, {N}\],\s+median tracking {N} m/s and a "
                            r"95th-percentile lean of {N}°, against {N}, {N} and {N}°")
     expected = [a["survival_rate"], *a["survival_wilson95"], a["tracking_rms_mps"]["q50"],
@@ -409,9 +377,7 @@ def test_tuning_table_and_figures_match_tune_summary_json():
         (peak,) = re.fullmatch(r"upright in all \(max \\\|θ\\\| ([\d.]+)°\)", mjx[i]).groups()
         assert matches(max(r["max_abs_pitch_deg"] for r in runs_), peak), column
 
-    text = section("## Gradient tuning of the gains, η* and α")
-    (train,) = quoted(text, r"robot inertias\): {N} s of training")
-    assert matches(doc["training_wall_time_s"], train)
+    text = section("tuning")
     skipped, dropped = quoted(text, r"{N} steps skipped, {N} example dropped")
     assert (doc["skipped_steps"], doc["dropped_examples"]) == (int(skipped), int(dropped))
     smooth, exact = quoted(text, r"smooth loss {N}, exact {N}")
@@ -440,11 +406,9 @@ def test_adaptive_threshold_figures_match_results_json():
     doc = json.loads((RESULTS / "adaptive_threshold" / "results.json").read_text())
     chatter = json.loads((RESULTS / "chattering" / "results.json").read_text())
     text = section(BEYOND)
-    text = text[text.index("**Friction-adaptive threshold**"):text.index("**Worst-case surfaces**")]
+    text = text[text.index("## A friction-adaptive threshold"):text.index("## Worst-case surfaces")]
     mc = doc["monte_carlo"]
     acc, rnd = mc["acceleration"], mc["random"]
-    (wall,) = quoted(text, r"re-run at `d772f7c` in {N} s")
-    assert matches(doc["wall_time_s"], wall)
     assert doc["tuned"]["plain"] == chatter["tuned"]["plain"]  # "resuming the plain variant"
     t = doc["tuned"]["adaptive"]
     eta, k_mu, k_a = quoted(text, r"Learned by gradient \(40 steps\): η\* {N}, k_μ {N},\s+k_a {N}")
@@ -495,9 +459,9 @@ def test_adaptive_threshold_figures_match_results_json():
 
 def test_worst_case_tables_match_results_json():
     doc = json.loads((RESULTS / "worst_case" / "results.json").read_text())
-    assert (doc["config"]["starts"], doc["config"]["steps"]) == (12, 20)  # the README's command
+    assert (doc["config"]["starts"], doc["config"]["steps"]) == (12, 20)  # the page's command
     names = doc["config"]["controllers"]
-    rows = table_rows("| scenario | pid | mtte | proposed |", after=BEYOND)
+    rows = table_rows("| scenario | pid | mtte | proposed |", after="## Worst-case surfaces")
     assert [r[0] for r in rows] == list(doc["smallest_mu_k"])
     for scenario, *cells in rows:
         for name, cell in zip(names, cells):
@@ -522,9 +486,7 @@ def test_worst_case_tables_match_results_json():
         assert matches(w["mu_k"], mu)
         assert (fell == "falls") == w["fell_longitudinal"] and (full == "falls") == w["fell_full_model"]
     text = section(BEYOND)
-    text = text[text.index("**Worst-case surfaces**"):]
-    (wall,) = quoted(text, r"command above, {N} s on the 2-core AMD EPYC")
-    assert matches(doc["wall_time_s"], wall)
+    text = text[text.index("## Worst-case surfaces"):]
     pid = [adv[s]["pid"] for s in ("acceleration", "deceleration")]
     acc, dec, theirs = quoted(text, r"per rollout it found {N} pid\s+falls \(acceleration\) and {N} "
                                     r"\(deceleration\) against random search's {N} in each")
@@ -550,14 +512,11 @@ def test_worst_case_tables_match_results_json():
 def test_yaw_gain_figures_match_tune_full_and_yaw_heldout_json():
     doc = json.loads((RESULTS / "tune_full" / "summary.json").read_text())
     held = json.loads((RESULTS / "yaw_gains_heldout" / "summary.json").read_text())
-    text = section("## Gradient tuning of the gains, η* and α")
-    text = text[text.index("* **Yaw gains, measured**"):text.index("* **Loss**")]
+    text = section("tuning", "## Results: the yaw gains on the full plant")
     steps, batch = quoted(text, r"`tune.py --plant\s+full --steps {N} --batch {N}`")
     assert (doc["config"]["plant"], doc["config"]["steps"], doc["config"]["batch"]) == \
         ("full", int(steps), int(batch))
-    train, skipped, dropped = quoted(text, r"{N} s of training on the loaded machine, {N} skipped\s+"
-                                           r"steps, {N} dropped examples")
-    assert matches(doc["training_wall_time_s"], train)
+    skipped, dropped = quoted(text, r"float32; {N} skipped\s+steps, {N} dropped examples")
     assert (doc["skipped_steps"], doc["dropped_examples"]) == (int(skipped), int(dropped))
     printed = quoted(text, r"from the paper's \({N}, {N}\) to \*\*\({N}, {N}\)\*\* \(and the gains to "
                            r"\({N}, {N}, {N},\s+{N}\), η\* {N}, α {N}; exact monitor loss {N} → {N}, "
