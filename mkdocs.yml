@@ -5,6 +5,7 @@ strict: true
 docs_dir: docs
 exclude_docs: |
   hooks.py
+  griffe_rst.py
 theme:
   name: material
   features:
@@ -35,6 +36,8 @@ plugins:
         python:
           paths: ["."]
           options:
+            extensions:
+              - docs/griffe_rst.py:RstToMarkdown
             docstring_style: null
             show_source: false
             show_root_heading: true

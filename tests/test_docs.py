@@ -156,6 +156,33 @@ def test_a_missing_benchmark_is_shown_as_not_measured(tmp_path, monkeypatch):
         assert "not measured" in render_docs.render_block(f"{kind}:gpu"), kind
 
 
+def test_docstrings_render_as_markdown():
+    """docs/griffe_rst.py turns the docstrings' reST tables and roles into Markdown for the API
+    reference: the robot-parameter table keeps its header and 14 fields, the frozen controller's
+    headerless input table its 8 rows with continuation lines joined."""
+    sys.path.insert(0, str(DOCS))
+    import griffe_rst
+
+    from twipjax.control.frozen import FrozenController
+    from twipjax.dynamics import params
+
+    md = griffe_rst.to_markdown(params.__doc__)
+    rows = [line for line in md.splitlines() if line.startswith("|")]
+    assert rows[0] == "| field | symbol | meaning |" and rows[1] == "|---|---|---|"
+    assert len(rows) == 2 + 14 and "| ``r`` | r | wheel radius, m |" in rows
+    assert "=====" not in md
+    import inspect
+
+    md = griffe_rst.to_markdown(inspect.getdoc(FrozenController.step))
+    rows = [line for line in md.splitlines() if line.startswith("|")]
+    assert len(rows) == 2 + 8 and rows[0] == "|  |  |"
+    assert any(r.startswith("| ``wheel_angle_left/right`` | rad, each wheel's encoder") and
+               "any offset is harmless." in r for r in rows)
+    assert griffe_rst.to_markdown("see :func:`one_patch_surface` and :class:`~a.B`") == \
+        "see `one_patch_surface` and `a.B`"
+    assert griffe_rst.to_markdown("a\n=== ===\nno end") == "a\n=== ===\nno end"
+
+
 def test_stale_block_is_reported_and_rewritten(tmp_path, monkeypatch, capsys):
     page = tmp_path / "page.md"
     block = "<!-- BEGIN GENERATED realistic_matrix -->\nstale\n<!-- END GENERATED realistic_matrix -->\n"

@@ -86,7 +86,7 @@ the limit a headroom of one control period's slew, ``|τ|_limit = |τ̂_max| + �
 τ̂_max equals the last applied torque, the conventional MTTE then acts as a slew-rate limit of ρ;
 once a wheel slips, τ̂_max drops to the torque the ground transmits and the limit clamps to it.
 The same headroom applies to the proposed limiter while it is engaged (one law). The outcomes of
-the README's table do not change for ρ from 50 to 2000 N·m/s (measured on the acceleration and
+the docs' reproduction table do not change for ρ from 50 to 2000 N·m/s (measured on the acceleration and
 deceleration scenarios).
 """
 
