@@ -172,6 +172,18 @@ def render_realistic_matrix(_: str = "") -> str:
     return "\n".join(lines)
 
 
+def render_attitude_gate(_: str = "") -> str:
+    """The step_down row with the gated filter of ``realistic_sensors()`` and with the simple one."""
+    doc = load(RESULTS / "reproduce_paper" / "outcomes.json")
+    rows = {"gated (`realistic_sensors()`)": doc["realistic"],
+            "simple (`attitude_accel_gate = 0`)": doc["realistic_ungated_attitude"]}
+    lines = ["| step_down, attitude filter | pid | mtte | proposed |", "|---|---|---|---|"]
+    for label, cells in rows.items():
+        by = {c["controller"]: c for c in cells if c["scenario"] == "step_down"}
+        lines.append(f"| {label} | {' | '.join(survival_cell(by[c]) for c in CONTROLLERS)} |")
+    return "\n".join(lines)
+
+
 def render_paper_outcomes(_: str = "") -> str:
     """One line per scenario: who falls with ideal sensors, and whether the paper says so."""
     doc = load(RESULTS / "reproduce_paper" / "outcomes.json")
@@ -436,6 +448,7 @@ RENDERERS = {
     "provenance": render_provenance,
     "realistic_matrix": render_realistic_matrix,
     "paper_outcomes": render_paper_outcomes,
+    "attitude_gate": render_attitude_gate,
     "readme_results": render_readme_results,
     "paper_ice": render_paper_ice,
     "mc_summary": render_mc_summary,

@@ -7,11 +7,15 @@ scenario in the style of Figs. 7–14 (``DIR/scenario_<name>.png``) and the Fig.
 (``DIR/fig3_step_response.png``). All twelve runs are one jitted, vmapped call.
 
 The matrix is then run again under ``realistic_sensors()`` (MEMS IMU with a complementary-filter
-pitch, 4096-count wrapping encoders, current-measured torque, one-period delays), ``--trials``
-seeded noise realisations per cell (trial j uses ``fold_in(PRNGKey(--seed), j)`` in every cell):
+pitch gated on |f| ≈ g, 4096-count wrapping encoders, current-measured torque, one-period
+delays), ``--trials`` seeded noise realisations per cell (trial j uses
+``fold_in(PRNGKey(--seed), j)`` in every cell):
 ``outcomes.json["realistic"]`` is a list of ``{scenario, controller, trials, survived, survival,
 survival_ci95: [lo, hi]}`` (Wilson 95 %), printed beside the deterministic table and drawn in
-``DIR/realistic_matrix.png``. ``--trials 0`` skips it.
+``DIR/realistic_matrix.png``. ``outcomes.json["realistic_ungated_attitude"]`` holds the step_down
+row again with the simple complementary filter (``attitude_accel_gate = 0``, the accelerometer
+trusted in flight and at the landing): what the gate of ``realistic_sensors()`` buys.
+``--trials 0`` skips both.
 """
 
 from __future__ import annotations
@@ -46,11 +50,12 @@ BACKENDS = {"analytic": "full", "mjx": "mjx", "mjx_static": "mjx_static"}
 DEFAULT_TRIALS = 32
 
 
-def realistic_matrix(robot, cases, data, ctrl, plant, trials, seed):
-    """The twelve cells under ``realistic_sensors()``, ``trials`` seeded runs each."""
+def realistic_matrix(robot, cases, data, ctrl, plant, trials, seed, sensors=None):
+    """The cells of ``cases`` under ``sensors`` (default ``realistic_sensors()``), ``trials``
+    seeded runs each."""
     if trials == 0:
         return []
-    sensors = validate_sensors(realistic_sensors())
+    sensors = validate_sensors(realistic_sensors() if sensors is None else sensors)
     run = jax.jit(lambda d, c: reproduce.simulate_grid_trials(robot, d, c, trials, sensors, seed,
                                                               plant))
     summary = jax.block_until_ready(run(data, ctrl))
@@ -204,6 +209,10 @@ def main(argv=None):
     bar.set_postfix_str(f"realistic sensors: {args.trials} trials × 12 cells")
     bar.update()
     realistic = realistic_matrix(robot, cases, data, ctrl, plant, args.trials, args.seed)
+    # the step_down row again with the simple (ungated) attitude filter: what the gate buys
+    step_cases, step_data, step_ctrl = reproduce.grid(robot, scenarios=("step_down",), plant=plant)
+    ungated = realistic_matrix(robot, step_cases, step_data, step_ctrl, plant, args.trials,
+                               args.seed, realistic_sensors()._replace(attitude_accel_gate=0.0))
     realistic_seconds = time.time() - started - sim_seconds
     bar.set_postfix_str("outcomes")
     bar.update()
@@ -248,7 +257,8 @@ def main(argv=None):
     }
     doc = {
         "schema": "twipjax.paper_outcomes", "version": 2, "results": results,
-        "realistic": realistic, "configuration": config, "simulation_wall_time_s": sim_seconds,
+        "realistic": realistic, "realistic_ungated_attitude": ungated,
+        "configuration": config, "simulation_wall_time_s": sim_seconds,
         "realistic_wall_time_s": realistic_seconds, "provenance": provenance(),
     }
     args.out.mkdir(parents=True, exist_ok=True)

@@ -67,7 +67,9 @@ def closed_loop(ctrls, steps):
     """Longitudinal closed loop, realistic sensors, on a long ice patch through the reference step
     at 3 s (the acceleration profile), one run per stacked controller."""
     ref = Reference(jnp.where(jnp.arange(steps) < 3000, 1.0, 2.0), jnp.zeros(steps))
-    sensors = realistic_sensors()
+    # the simple (ungated) attitude filter: the sequences the tolerances above were measured on
+    # (the estimate is upstream of the controller; the gate changes the sequence, not the law)
+    sensors = realistic_sensors()._replace(attitude_accel_gate=0.0)
     return jax.jit(jax.vmap(lambda c: sim.simulate("longitudinal", lon.rolling_state(P), ref, P,
                                                    ICE_RUN, c, sensors, jax.random.PRNGKey(3))))(
         stack(ctrls))

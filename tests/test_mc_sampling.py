@@ -79,6 +79,8 @@ def test_sample_sensors_maps_every_draw_to_its_channel(key):
     assert np.all(cpr == np.round(cpr)) and cpr.min() >= 1024 and cpr.max() <= 262144
     np.testing.assert_array_equal(np.asarray(s.attitude_time_constant),
                                   np.asarray(p.attitude_time_constant))
+    # the study stresses the simple, ungated attitude filter (realistic_sensors() gates it)
+    assert base.attitude_accel_gate > 0 and float(jnp.max(jnp.abs(s.attitude_accel_gate))) == 0.0
     # the channels the example does not draw keep realistic_sensors()' values
     for name in ("torque_gain_error", "gyro_bias_walk", "encoder_period", "torque_resolution"):
         np.testing.assert_array_equal(np.asarray(getattr(s, name)), getattr(base, name), err_msg=name)

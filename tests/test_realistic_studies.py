@@ -100,6 +100,12 @@ def test_main_job_realistic_matrix(tmp_path, capsys):
     for scenario in ("acceleration", "deceleration"):
         assert by[(scenario, "proposed")] == 1.0
         assert by[(scenario, "pid")] == 0.0 and by[(scenario, "mtte")] == 0.0
+    # off the step, the gated attitude filter keeps pid up where the simple one topples it
+    assert by[("step_down", "pid")] == 1.0
+    ungated = {c["controller"]: c["survival"] for c in doc["realistic_ungated_attitude"]}
+    assert set(ungated) == {"pid", "mtte", "proposed"} and ungated["pid"] == 0.0
+    assert all(c["scenario"] == "step_down" and c["trials"] == 4
+               for c in doc["realistic_ungated_attitude"])
     printed = capsys.readouterr().out
     assert "realistic sensors (4 seeded trials per cell)" in printed
     assert doc["configuration"]["realistic_sensors"]["counts_per_rev"] == 4096.0
@@ -107,11 +113,12 @@ def test_main_job_realistic_matrix(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_a_fast_complementary_filter_topples_pid_off_the_step():
-    """The realistic matrix's step_down failures come from the attitude filter: during the 0.17 s
-    flight the accelerometer reads ~0 and at the landing it spikes, and a 0.5 s complementary
-    filter lets that into the pitch. Perfect sensors but that filter: pid falls; with a 2 s
-    filter, or the true pitch, it stays up (measured: max |θ| 13.1° and 7.4°)."""
+def test_a_fast_complementary_filter_topples_pid_off_the_step_and_the_gate_prevents_it():
+    """During the 0.17 s flight off the step the accelerometer reads ~0 and at the landing it
+    spikes. Perfect sensors but a 0.5 s complementary filter that trusts the accelerometer always:
+    pid falls; with a 2 s filter, or the true pitch, it stays up (measured: max |θ| 13.1° and
+    7.4°). With the accelerometer gated as ``realistic_sensors()`` does (no trust beyond
+    | |f| − g | = 2 m/s²) the same 0.5 s filter keeps it up."""
     from twipjax.dynamics.params import paper_robot
     from twipjax.dynamics.sensors import IDEAL_SENSORS
     from twipjax.optimize import reproduce
@@ -120,9 +127,13 @@ def test_a_fast_complementary_filter_topples_pid_off_the_step():
     jax.config.update("jax_enable_x64", True)
     _, data, ctrl = reproduce.grid(P, scenarios=("step_down",), controllers=("pid",))
     run = jax.jit(lambda s: reproduce.simulate_grid_trials(P, data, ctrl, 1, s, 0))
-    fell = {tau: bool(np.asarray(run(IDEAL_SENSORS._replace(attitude_time_constant=tau)).fell)[0, 0])
-            for tau in (0.0, 0.5, 2.0)}
-    assert fell == {0.0: False, 0.5: True, 2.0: False}
+
+    def fell(**sensors):
+        return bool(np.asarray(run(IDEAL_SENSORS._replace(**sensors)).fell)[0, 0])
+
+    assert {tau: fell(attitude_time_constant=tau) for tau in (0.0, 0.5, 2.0)} == \
+        {0.0: False, 0.5: True, 2.0: False}
+    assert not fell(attitude_time_constant=0.5, attitude_accel_gate=2.0)
 
 
 def test_the_shipped_tuned_controller_loads_as_the_gyro_law():

@@ -25,6 +25,7 @@ from twipjax.scenarios import paper_scenario
 
 P = paper_robot()
 EQUIV = 2e-13  # N·m (relative and absolute); measured agreement 1.4e-14 (C vs Python: bit-equal)
+SIMPLE_FILTER_SENSORS = realistic_sensors()._replace(attitude_accel_gate=0.0)
 
 
 def run_c(config, inputs, rates, tmp_path, tag):
@@ -53,14 +54,17 @@ def as_inputs(traj, i=None):
 @pytest.fixture(scope="module")
 def realistic_runs():
     """Paper acceleration on ice, realistic sensors (wrapping 4096-count encoders, CF pitch,
-    noise, delays), proposed and mtte with both reconstructions, up to each fall."""
+    noise, delays), proposed and mtte with both reconstructions, up to each fall. The attitude
+    filter is the simple, ungated one: the attitude estimate is upstream of the controller, so
+    the gate changes the sequence, not what is compared, and these are the sequences the
+    tolerances and fault-free claims below were measured on."""
     data, _ = paper_scenario("acceleration", P, duration=5.0)
     cases = [(m, s) for m in ("proposed", "mtte") for s in WHEEL_RATE_SOURCES]
     out = []
     for mode, source in cases:
         ctrl = paper_controller(mode, wheel_rate_source=source)
         traj = jax.jit(lambda c: sim.simulate("full", data.initial_state, data.reference, P,
-                                              data.surface, c, realistic_sensors(),
+                                              data.surface, c, SIMPLE_FILTER_SENSORS,
                                               jax.random.PRNGKey(3)))(ctrl)
         fell = np.asarray(traj.fallen)
         n = int(np.argmax(fell)) if fell.any() else len(fell)

@@ -232,8 +232,86 @@ def test_accelerometer_tilt_is_atan2_of_the_specific_force():
     assert float(accelerometer_pitch(jnp.zeros(2))) == 0.0  # free fall: bounded
 
 
+def test_accelerometer_trust_gate_is_flat_then_linear_then_closed():
+    from twipjax.dynamics.sensors import accel_trust
+
+    def trust(magnitude, gate=2.0, angle=0.3):  # a specific force of |f| = magnitude, any tilt
+        f = jnp.array([-magnitude * np.sin(angle), magnitude * np.cos(angle)])
+        return float(accel_trust(f, gate, P.g))
+
+    assert trust(P.g) == 1.0 and trust(P.g + 0.99) == 1.0 and trust(P.g - 0.99) == 1.0  # |d| <= G/2
+    assert trust(P.g + 1.5) == pytest.approx(0.5, abs=1e-12)  # linear between G/2 and G
+    assert trust(P.g - 1.5) == pytest.approx(0.5, abs=1e-12)
+    assert trust(P.g + 1.8) == pytest.approx(0.2, abs=1e-12)
+    assert trust(P.g + 2.0) == 0.0 and trust(0.0) == 0.0 and trust(40.0) == 0.0  # fall, spike
+    assert trust(0.0, gate=0.0) == 1.0 and trust(40.0, gate=0.0) == 1.0  # no gate: always
+    assert trust(P.g + 3.0, gate=8.0) == 1.0 and trust(P.g + 6.0, gate=8.0) == 0.5  # scales with G
+
+
+def test_gated_filter_integrates_the_gyro_alone_when_the_gate_is_closed(key):
+    from twipjax.dynamics.sensors import accelerometer_pitch, attitude_filter
+
+    prev, rate, force = jnp.asarray(0.02), jnp.asarray(0.3), jnp.array([-3.0, 9.0])
+    tau = 0.5
+    gamma = tau / (tau + DT)
+    plain = float(attitude_filter(prev, rate, force, tau, DT))
+    assert plain == float(gamma * (prev + rate * DT) + (1 - gamma) * accelerometer_pitch(force))
+    assert float(attitude_filter(prev, rate, force, tau, DT, 1.0)) == plain  # bit for bit
+    assert float(attitude_filter(prev, rate, force, tau, DT, 0.0)) == pytest.approx(
+        float(prev + rate * DT), abs=1e-15)  # the gyro alone
+    half = float(attitude_filter(prev, rate, force, tau, DT, 0.5))
+    expected = (1 - 0.5 * (1 - gamma)) * (prev + rate * DT) + 0.5 * (1 - gamma) * accelerometer_pitch(
+        force)
+    assert half == pytest.approx(float(expected), abs=1e-15)
+    # at standstill (|f| = g) the gated filter is the plain one, sample for sample, to rounding
+    # (XLA may contract the filter's multiply-adds differently once the gate is a runtime value)
+    cfg = IDEAL_SENSORS._replace(attitude_time_constant=0.05, gyro_noise=0.02, accel_noise=0.02)
+    np.testing.assert_allclose(
+        np.asarray(_filter_run(cfg._replace(attitude_accel_gate=2.0), 500, key, _standstill(0.1))),
+        np.asarray(_filter_run(cfg, 500, key, _standstill(0.1))), rtol=1e-12, atol=1e-15)
+    # in free fall the plain filter is pulled to the (undefined) accelerometer tilt, 0; the gated
+    # one keeps its estimate
+    fall = _standstill(0.2)._replace(vertical_acc=jnp.asarray(-P.g))
+    fall = fall._replace(imu_acc=imu_acceleration(fall.pitch, 0.0, 0.0, 0.0, -P.g, P.l_imu, P.g))
+    plain = np.asarray(_filter_run(IDEAL_SENSORS._replace(attitude_time_constant=0.05), 500, key, fall))
+    gated = np.asarray(_filter_run(IDEAL_SENSORS._replace(attitude_time_constant=0.05,
+                                                          attitude_accel_gate=2.0), 500, key, fall))
+    assert abs(plain[-1] + 0.2) < 1e-3  # the estimate collapsed to 0: error −θ
+    assert np.max(np.abs(gated)) < 1e-12
+
+
+@pytest.mark.slow
+def test_flight_and_landing_do_not_enter_the_gated_pitch_estimate():
+    """Off the paper's step (full model, ideal sensors but the 0.5 s attitude filter), the pitch
+    estimate's error grows by less than 0.5° beyond its value at take-off, from take-off to 0.3 s
+    after landing, with the gate of ``realistic_sensors()``, against more than 10° for the
+    simple filter (measured 0.03° and 26.5°). (Before take-off both carry the filter's usual
+    tilt error from the chassis acceleration, about 2.4° here; after landing the gated one
+    resumes its correction.)"""
+    from twipjax import sim
+    from twipjax.control.controller import paper_controller
+    from twipjax.scenarios import paper_scenario
+
+    jax.config.update("jax_enable_x64", True)
+    data, _ = paper_scenario("step_down", P)
+    ctrl = paper_controller("proposed")
+    run = jax.jit(lambda s: sim.simulate("full", data.initial_state, data.reference, P,
+                                         data.surface, ctrl, s, jax.random.PRNGKey(0)))
+    gate = realistic_sensors().attitude_accel_gate
+    moved = {}
+    for g in (gate, 0.0):
+        traj = run(IDEAL_SENSORS._replace(attitude_time_constant=0.5, attitude_accel_gate=g))
+        t = np.asarray(traj.t)
+        air = np.flatnonzero(np.asarray(traj.normal_force) <= 0)
+        assert 0.15 < t[air[-1]] - t[air[0]] < 0.2  # the flight
+        err = np.degrees(np.asarray(traj.measurement.pitch) - np.asarray(traj.pitch))
+        window = (t >= t[air[0]]) & (t <= t[air[-1]] + 0.3)
+        moved[g] = float(np.max(np.abs(err[window])) - abs(err[air[0] - 1]))
+    assert moved[gate] < 0.5 and moved[0.0] > 10.0, moved
+
+
 @pytest.mark.parametrize("field,value,match", [
-    ("gyro_noise", -0.1, ">= 0"), ("pitch_noise", float("nan"), "finite"),
+    ("gyro_noise", -0.1, ">= 0"), ("attitude_accel_gate", -1.0, ">= 0"), ("pitch_noise", float("nan"), "finite"),
     ("imu_delay", 1.5, "whole periods"), ("encoder_delay", 4.0, "whole periods"),
     ("torque_gain_error", -1.0, "> -1"), ("counts_per_rev", "many", "real scalar"),
 ])

@@ -28,6 +28,10 @@ Conventions and units
   gyro pitch rate back to get the absolute wheel rate.
 * Attitude: the true pitch, or (``attitude_time_constant > 0``) a complementary filter over the
   simulated gyro and accelerometer, as a robot's AHRS computes it; white noise and a bias on top.
+  With ``attitude_accel_gate`` G > 0 the filter trusts the accelerometer only while the specific
+  force's magnitude is near g (Mahony/Madgwick-style gain scheduling, :func:`accel_trust`): full
+  weight while ``| |f| − g | <= G/2``, none beyond G, linear between; in flight (|f| ≈ 0) and at
+  a landing spike it integrates the gyro alone. G = 0 is the simple filter.
 * Gyro bias: a random walk from ``gyro_bias`` (``gyro_bias_walk``), carried in :class:`SensorState`.
 * Motor torque (N·m) as the drive estimates it from current × torque constant × gear ratio ×
   efficiency: the applied torque times ``(1 + torque_gain_error)`` plus noise and bias, quantised
@@ -89,7 +93,9 @@ class SensorConfig(NamedTuple):
     many periods ago is delivered. ``attitude_time_constant`` τ_a > 0 makes the pitch the output of
     a complementary filter over the simulated gyro and accelerometer (:func:`attitude_filter`);
     0 gives the true pitch plus ``pitch_bias`` and white ``pitch_noise``, which are added on top
-    of the filter's output too (an AHRS's own output error).
+    of the filter's output too (an AHRS's own output error). ``attitude_accel_gate`` G (m/s²) > 0
+    gates the filter's accelerometer correction by the specific force's distance from g
+    (:func:`accel_trust`); 0 keeps the simple filter, which trusts the accelerometer always.
     """
 
     accel_noise: Any = 0.0  # m/s²
@@ -109,6 +115,7 @@ class SensorConfig(NamedTuple):
     attitude_time_constant: Any = 0.0  # s, τ_a of the complementary filter (0: no filter)
     encoder_period: Any = 0.0  # rad: the encoder reading wraps into [0, P) (0: never wraps)
     torque_resolution: Any = 0.0  # N·m, quantum of the current-based torque reading (0: none)
+    attitude_accel_gate: Any = 0.0  # m/s², accelerometer gate G of the filter (0: no gate)
 
 
 class SensorState(NamedTuple):
@@ -153,7 +160,10 @@ def realistic_sensors() -> SensorConfig:
     * Accelerometer: 0.04 m/s² per sample (≈ 180 µg/√Hz over 500 Hz).
     * Attitude: a complementary filter with τ_a = 0.5 s over that gyro and accelerometer (its
       error is coloured: low-passed chassis acceleration / g plus high-passed gyro drift), no
-      extra white noise on top.
+      extra white noise on top, with the accelerometer gated as robot AHRSs do: full trust while
+      | |f| − g | <= 1 m/s² (≈ 0.1 g), none beyond 2 m/s² (``attitude_accel_gate`` = 2). The
+      gate never closes on level driving (|f| − g ≈ V̇² / 2g: 0.05 m/s² at V̇ = 1 m/s², 0.2 at
+      2 m/s²) and closes in free fall (|f| ≈ 0) and at a landing spike (|f| ≫ g).
     * Encoders: 4096 counts per revolution (a 12-bit magnetic encoder on a hub motor), reading
       relative to the body and wrapping every revolution (an absolute encoder).
     * Motor torque from the phase current: 0.05 N·m noise, 0.01 N·m quantum (a 12-bit current ADC
@@ -165,7 +175,7 @@ def realistic_sensors() -> SensorConfig:
         pitch_bias=0.0, counts_per_rev=4096.0, torque_noise=0.05, torque_bias=0.0,
         torque_gain_error=0.0, imu_delay=1.0, encoder_delay=1.0, torque_delay=1.0,
         gyro_bias_walk=1e-4, attitude_time_constant=0.5, encoder_period=2.0 * math.pi,
-        torque_resolution=0.01,
+        torque_resolution=0.01, attitude_accel_gate=2.0,
     )
 
 
@@ -246,10 +256,29 @@ def specific_force_from_eq7(imu_acc, pitch, g):
     return jnp.stack([imu_acc[0] - 2.0 * g * jnp.sin(pitch), imu_acc[1] + 2.0 * g * jnp.cos(pitch)])
 
 
-def attitude_filter(previous, gyro_pitch_rate, specific_force, time_constant, dt):
+def accel_trust(specific_force, gate, g):
+    """Weight in [0, 1] of the accelerometer's tilt in the attitude filter (``gate`` G, m/s²).
+
+    ``d = | |f| − g |`` is how far the specific force's magnitude is from gravity's: the tilt
+    ``atan2(−f_x, f_z)`` is only a tilt while the body is not accelerating, i.e. ``|f| ≈ g``. The
+    weight is 1 for ``d <= G/2``, 0 for ``d >= G`` and linear between (a Mahony/Madgwick-style
+    gain that falls to 0); ``G = 0`` gives 1 always (the simple filter). No gradient flows
+    through the gate's switching (it is piecewise linear, like the clamp it is).
+    """
+    safe = jnp.where(gate > 0, gate, 1.0)
+    squared = specific_force[0] ** 2 + specific_force[1] ** 2
+    deviation = jnp.abs(jnp.sqrt(jnp.maximum(squared, 1e-30)) - g)  # finite gradient at f = 0
+    trust = jnp.clip(2.0 - 2.0 * deviation / safe, 0.0, 1.0)
+    return jnp.where(gate > 0, trust, 1.0)
+
+
+def attitude_filter(previous, gyro_pitch_rate, specific_force, time_constant, dt, trust=1.0):
     """One step of the complementary filter ``θ̂_k = γ (θ̂_{k−1} + θ̇_gyro dt) + (1 − γ) θ_acc``.
 
     ``γ = τ_a / (τ_a + dt)``; ``θ_acc`` from :func:`accelerometer_pitch` of the specific force.
+    ``trust`` w ∈ [0, 1] (:func:`accel_trust`) scales the accelerometer's gain: the filter uses
+    ``γ_w = 1 − (1 − γ) w``, so w = 0 integrates the gyro alone and w = 1 is the filter above
+    (bit for bit).
     Error statistics (documented, tested) for small angles with white
     gyro noise σ_g, white accelerometer noise σ_a on a_x and a constant gyro bias b: the error is
     an AR(1) process with lag-one correlation γ, stationary variance
@@ -257,6 +286,7 @@ def attitude_filter(previous, gyro_pitch_rate, specific_force, time_constant, dt
     the filter's memory).
     """
     gamma = time_constant / (time_constant + dt)
+    gamma = jnp.where(trust >= 1.0, gamma, 1.0 - (1.0 - gamma) * trust)
     return gamma * (previous + gyro_pitch_rate * dt) + (1.0 - gamma) * accelerometer_pitch(
         specific_force)
 
@@ -298,8 +328,9 @@ def measure(kin: PlantKinematics, params: RobotParams, config: SensorConfig, key
     filtered = config.attitude_time_constant > 0
     tau_a = jnp.where(filtered, config.attitude_time_constant, 1.0)
     force = specific_force_from_eq7(imu_acc, kin.pitch, params.g)  # what the accelerometer senses
-    estimate = jnp.where(filtered, attitude_filter(state.pitch_estimate, gyro[0], force, tau_a, dt),
-                         ideal.pitch)
+    trust = accel_trust(force, config.attitude_accel_gate, params.g)
+    estimate = jnp.where(filtered, attitude_filter(state.pitch_estimate, gyro[0], force, tau_a, dt,
+                                                   trust), ideal.pitch)
     torque = (ideal.motor_torque * (1.0 + config.torque_gain_error) + config.torque_bias
               + config.torque_noise * n_tau)
     meas = Measurement(

@@ -42,11 +42,13 @@ field                 default                meaning
 ====================  =====================  ==============================================
 
 The sensors are ``realistic_sensors()`` (gyro bias random walk, 2π-wrapping encoders, torque
-quantisation) with the levels above. The ranges reach at least twice past every controller's
-cliff measured by ``experiments/sensor_tolerance.py`` (the level where its survival on the paper's
-ice drops below 0.5: conventional MTTE at 43.7 mrad pitch noise, 0.174 rad/s gyro noise and
-22 500 counts per revolution; the proposed law showed none within the tested levels); noise levels are
-log-uniform, so half the draws lie below the geometric mean of each range. The controller keeps
+quantisation) with the levels above and the attitude filter ungated (``attitude_accel_gate`` 0:
+the simple complementary filter, the harder case). The ranges reach at least twice past every
+controller's cliff measured by ``experiments/sensor_tolerance.py`` (the level where its survival
+on the paper's ice drops below 0.5: conventional MTTE at 43.7 mrad pitch noise, 0.160 rad/s gyro
+noise and 29 900 counts per revolution; the proposed law showed none within the tested levels);
+noise levels are log-uniform, so half the draws lie below the geometric mean of each range. The
+controller keeps
 the *nominal* robot as its model while the plant is perturbed (model mismatch).
 """
 
@@ -293,7 +295,10 @@ def sample_params(key, dist: Distributions, scenario: str = "random") -> SampleP
 
 def sample_sensors(p: SampleParams) -> SensorConfig:
     """The sensors of one example: ``realistic_sensors()`` with the sampled channel levels (every
-    draw, signs included, lives in ``p``)."""
+    draw, signs included, lives in ``p``), and the attitude filter *ungated*
+    (``attitude_accel_gate = 0``): the study stresses the simple complementary filter, which
+    trusts the accelerometer in flight and at landings too, the harder case for every
+    controller."""
     base = realistic_sensors()
     noise = p.noise_scale * p.sensor_noise
     bias = p.bias_scale * p.sensor_bias
@@ -302,6 +307,7 @@ def sample_sensors(p: SampleParams) -> SensorConfig:
         pitch_bias=bias[0], gyro_bias=bias[1], accel_bias=bias[2], torque_bias=bias[3],
         counts_per_rev=p.encoder_cpr, imu_delay=p.sensor_delay, encoder_delay=p.sensor_delay,
         torque_delay=p.sensor_delay, attitude_time_constant=p.attitude_time_constant,
+        attitude_accel_gate=0.0,
     )
 
 
