@@ -311,7 +311,8 @@ def test_flight_and_landing_do_not_enter_the_gated_pitch_estimate():
 
 
 @pytest.mark.parametrize("field,value,match", [
-    ("gyro_noise", -0.1, ">= 0"), ("attitude_accel_gate", -1.0, ">= 0"), ("pitch_noise", float("nan"), "finite"),
+    ("gyro_noise", -0.1, ">= 0"), ("attitude_accel_gate", -1.0, ">= 0"),
+    ("pitch_noise", float("nan"), "finite"),
     ("imu_delay", 1.5, "whole periods"), ("encoder_delay", 4.0, "whole periods"),
     ("torque_gain_error", -1.0, "> -1"), ("counts_per_rev", "many", "real scalar"),
 ])
