@@ -26,7 +26,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from c_harness import compile_harness
+from c_harness import compile_harness, sanitizer_env
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -388,12 +388,15 @@ def _runtime_configs():
 
 
 class CRuntime:
-    """One compiled header, kept running: a reset line, then one line per step."""
+    """One compiled header, kept running: a reset line, then one line per step. ``sanitize``:
+    the test-only AddressSanitizer + UndefinedBehaviorSanitizer build, which aborts at its first
+    report."""
 
-    def __init__(self, config, directory: Path):
-        binary = compile_harness(directory, c_header(config), PERSISTENT_HARNESS)
-        self.proc = subprocess.Popen([str(binary)], stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, text=True, bufsize=1)
+    def __init__(self, config, directory: Path, sanitize: bool = False):
+        binary = compile_harness(directory, c_header(config), PERSISTENT_HARNESS, sanitize=sanitize)
+        self.proc = subprocess.Popen([str(binary)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                     stderr=subprocess.PIPE, text=True, bufsize=1,
+                                     env=sanitizer_env() if sanitize else None)
 
     def run(self, rates, rows):
         lines = [f"R {rates[0]!r} {rates[1]!r}"] + ["S " + " ".join(repr(float(v)) for v in row)
@@ -402,22 +405,31 @@ class CRuntime:
         self.proc.stdin.flush()
         out = []
         for _ in rows:
-            a, b, code = self.proc.stdout.readline().split()
+            line = self.proc.stdout.readline()
+            assert line, self.proc.stderr.read()[-4000:]  # the process died: its report
+            a, b, code = line.split()
             out.append((float(a), float(b), int(code)))
         return out
 
     def close(self):
+        """End the process: exit status 0 and nothing on stderr (no sanitizer report)."""
         self.proc.stdin.close()
-        self.proc.wait(timeout=10)
+        code = self.proc.wait(timeout=30)
+        err = self.proc.stderr.read()
+        assert code == 0 and not err, (code, err[-4000:])
 
 
 @pytest.fixture(scope="module")
 def runtimes(tmp_path_factory):
+    """Per configuration: the compiled header (-O2) and its sanitized twin, both kept running.
+    Closing them at the end asserts that the sanitized ones exited cleanly with no report."""
     root = tmp_path_factory.mktemp("c_runtime")
-    made = {name: (cfg, CRuntime(cfg, root / name)) for name, cfg in _runtime_configs().items()}
+    made = {name: (cfg, CRuntime(cfg, root / name), CRuntime(cfg, root / f"{name}_asan", True))
+            for name, cfg in _runtime_configs().items()}
     yield made
-    for _, c in made.values():
+    for _, c, asan in made.values():
         c.close()
+        asan.close()
 
 
 SPECIAL = [math.nan, -math.nan, math.inf, -math.inf, 1e308, -1e308, 5e-324, -5e-324, -0.0,
@@ -467,11 +479,12 @@ def measurement_sequences(draw):
           max_examples=settings().max_examples * 15, deadline=None)
 @given(st.sampled_from(sorted(_runtime_configs())), measurement_sequences())
 def test_python_and_c_runtimes_agree_on_hostile_sequences(runtimes, name, case):
-    config, c_runtime = runtimes[name]
+    config, c_runtime, sanitized = runtimes[name]
     rates, rows = case
     ctrl = FrozenController(config)
     ctrl.reset(*rates)
     c_out = c_runtime.run(rates, rows)
+    assert sanitized.run(rates, rows) == c_out  # the sanitized build: no report, same bits
     limit = config.torque_limit
     for k, (row, (cl, cr, c_code)) in enumerate(zip(rows, c_out)):
         tl, tr = ctrl.step(*row)

@@ -87,12 +87,36 @@ def test_realistic_sequences_wrap_and_frozen_python_matches_jax(realistic_runs):
 
 
 def test_realistic_sequences_c_matches_python(realistic_runs, tmp_path):
+    """The compiled header, and its AddressSanitizer + UndefinedBehaviorSanitizer build (which
+    aborts at any report), reproduce the Python runtime on the realistic runs."""
     for mode, source, ctrl, inputs, _, rates, _ in realistic_runs:
         cfg = config_from_params(ctrl)
         c_torques, c_faults = run_c(cfg, inputs, rates, tmp_path, f"{mode}_{source}")
         assert not c_faults.any()
         np.testing.assert_allclose(c_torques, run_python(cfg, inputs, rates)[0], rtol=EQUIV,
                                    atol=EQUIV, err_msg=f"{mode}/{source}")
+        asan_torques, asan_faults = c_harness.run_c(cfg, inputs, rates,
+                                                    tmp_path / f"{mode}_{source}_asan", sanitize=True)
+        np.testing.assert_array_equal(asan_torques, c_torques)
+        np.testing.assert_array_equal(asan_faults, c_faults)
+
+
+def test_the_sanitized_build_reports_a_planted_out_of_bounds_read(tmp_path):
+    """The sanitizer runs can fail: a header with its overflow check reading one element past
+    its array aborts with the sanitizers' report (UBSan's bounds check fires first), which the
+    harness turns into a failure."""
+    cfg = config_from_params(paper_controller("proposed"))
+    header = c_harness.c_header(cfg)
+    planted = header.replace("for (i = 0; i < 26; ++i) {", "for (i = 0; i < 27; ++i) {")
+    assert planted != header
+    binary = c_harness.compile_harness(tmp_path / "planted", planted, sanitize=True)
+    inputs = np.array([[0.0, 0.0, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0, -P.g, 0.0, 0.0]] * 3)
+    with pytest.raises(AssertionError, match="index 26 out of bounds|AddressSanitizer"):
+        c_harness.run_binary(binary, inputs, (0.0, 0.0), env=c_harness.sanitizer_env())
+    torques, faults = c_harness.run_binary(c_harness.compile_harness(tmp_path / "clean", header,
+                                                                     sanitize=True),
+                                           inputs, (0.0, 0.0), env=c_harness.sanitizer_env())
+    assert not faults.any() and np.all(torques > 0)  # leaning forward: drive forward
 
 
 def test_gyro_reconstruction_keeps_the_proposed_law_up_under_realistic_sensors(realistic_runs):

@@ -190,7 +190,13 @@ def summarize(traj: Trajectory) -> Summary:
 
 def _closed_loop(plant_name, initial_state, robot, surface, controller, sensors, key, smoothing,
                  substeps, fall_angle):
-    """``(carry0, step)`` of the closed loop; ``step(carry, (k, ref)) -> (carry, Trajectory row)``."""
+    """``(carry0, step, observe, advance, wheel_rate0)`` of the closed loop.
+
+    ``step(carry, (k, ref)) -> (carry, (Trajectory row, diverged))`` is one period with the JAX
+    controller; it is ``observe(carry) -> measurement``, the controller, then
+    ``advance(carry, torques, k) -> (carry, (kinematics, normal, mu_k, finite))``, which
+    :func:`external_loop` exposes for a controller outside JAX. ``wheel_rate0``: the wheels'
+    initial rates (rad/s)."""
     plant = get_plant(plant_name)
     dt = controller.dt
     sub_dt = dt / substeps
@@ -216,11 +222,14 @@ def _closed_loop(plant_name, initial_state, robot, surface, controller, sensors,
             mu_k = contact.mu_k + zeros2
         return state, normal, mu_k
 
-    def step(carry, inputs):
+    def observe(carry):
+        """The measurement the controller reads this period."""
+        history = carry[3]
+        return history if noiseless else delay(history, sensors)
+
+    def advance(carry, torques, k):
+        """Apply ``torques`` (stopped: 0) for one period, measure, and update the fall flag."""
         state, ctrl, sensor_state, history, stopped = carry
-        k, ref = inputs
-        delivered = history if noiseless else delay(history, sensors)
-        torques, ctrl, info = controller_step(ctrl, delivered, ref, controller)
         torques = jnp.where(stopped, 0.0, torques)
         new, normal, mu_k = plant_step(state, torques)
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(new)]))
@@ -234,6 +243,15 @@ def _closed_loop(plant_name, initial_state, robot, surface, controller, sensors,
                                              sensor_state, dt)
             history = push_history(history, meas_new)
         stopped = stopped | ~finite | (jnp.abs(kin.pitch) > fall_angle)
+        return (new, ctrl, sensor_state, history, stopped), (kin, normal, mu_k, finite)
+
+    def step(carry, inputs):
+        k, ref = inputs
+        delivered = observe(carry)
+        torques, ctrl, info = controller_step(carry[1], delivered, ref, controller)
+        carry = (carry[0], ctrl, *carry[2:])
+        carry, (kin, normal, mu_k, finite) = advance(carry, torques, k)
+        stopped = carry[4]
         row = Trajectory(
             t=(k + 1) * dt, x=kin.x, y=kin.y, yaw=kin.yaw, v=kin.v, pitch=kin.pitch,
             yaw_rate=kin.yaw_rate, wheel_rate=kin.wheel_rate, slip=wheel_slip(kin, robot),
@@ -241,10 +259,10 @@ def _closed_loop(plant_name, initial_state, robot, surface, controller, sensors,
             yaw_rate_ref=ref.yaw_rate_ref, fallen=stopped, info=info, measurement=delivered,
             diverged=~finite,
         )
-        return (new, ctrl, sensor_state, history, stopped), (row, ~finite)
+        return carry, (row, ~finite)
 
     carry0 = (initial_state, ctrl0, sensors0, history0, jnp.zeros((), bool))
-    return carry0, step
+    return carry0, step, observe, advance, kin0.wheel_rate
 
 
 def simulate(
@@ -262,8 +280,8 @@ def simulate(
     fall_angle: float = FALL_ANGLE,
 ) -> Trajectory:
     """Run the closed loop over the reference profile (``reference.v_ref``: (n,) per period)."""
-    carry0, step = _closed_loop(plant_name, initial_state, robot, surface, controller, sensors, key,
-                                smoothing, substeps, fall_angle)
+    carry0, step, *_ = _closed_loop(plant_name, initial_state, robot, surface, controller, sensors,
+                                    key, smoothing, substeps, fall_angle)
     n = jnp.shape(reference.v_ref)[0]
 
     def body(carry, inputs):
@@ -272,6 +290,49 @@ def simulate(
 
     _, traj = jax.lax.scan(body, carry0, (jnp.arange(n), reference))
     return traj
+
+
+class ExternalLoop(NamedTuple):
+    """The closed loop with the controller outside JAX (e.g. a compiled C runtime), one period
+    at a time: ``observe(carry) -> Measurement`` is what the controller reads, and
+    ``advance(carry, torques, k) -> (carry, PlantKinematics, fallen)`` applies its (2,) wheel
+    torques (N·m) in period ``k`` (the sensor noise of period k is ``fold_in(key, k)``, as in
+    :func:`simulate`). ``wheel_rate0``: the wheels' initial rates (rad/s), for the controller's
+    reset. Pure functions of one example; the caller applies ``jit`` and ``vmap``."""
+
+    carry0: Any
+    observe: Callable
+    advance: Callable
+    wheel_rate0: Any
+
+
+def external_loop(
+    plant_name: str,
+    initial_state,
+    robot: RobotParams,
+    surface: Surface,
+    controller: ControllerParams,
+    sensors: SensorConfig = IDEAL_SENSORS,
+    key=None,
+    smoothing: ContactSmoothing = EXACT_CONTACT,
+    *,
+    substeps: int = 1,
+    fall_angle: float = FALL_ANGLE,
+) -> ExternalLoop:
+    """The plant and sensors of :func:`simulate` for a controller that is not a JAX function.
+
+    ``controller`` sets only the control period ``dt`` and the JAX controller state carried (and
+    unused) in ``carry``. Driving ``advance`` with the JAX controller's torques gives
+    :func:`simulate`'s trajectory (tested)."""
+    carry0, _, observe, advance, rate0 = _closed_loop(plant_name, initial_state, robot, surface,
+                                                      controller, sensors, key, smoothing,
+                                                      substeps, fall_angle)
+
+    def external_advance(carry, torques, k):
+        carry, (kin, _, _, _) = advance(carry, torques, k)
+        return carry, kin, carry[4]
+
+    return ExternalLoop(carry0, observe, external_advance, rate0)
 
 
 def simulate_reduce(
@@ -304,8 +365,8 @@ def simulate_reduce(
     contact solve's :data:`~twipjax.dynamics.full.REMAT_SAVED`, 20 floats) and recomputes the
     rest, trading flops for memory traffic.
     """
-    carry0, step = _closed_loop(plant_name, initial_state, robot, surface, controller, sensors, key,
-                                smoothing, substeps, fall_angle)
+    carry0, step, *_ = _closed_loop(plant_name, initial_state, robot, surface, controller, sensors,
+                                    key, smoothing, substeps, fall_angle)
     dt = controller.dt
 
     def body(state, k):
