@@ -349,6 +349,176 @@ int main(void){ twip_state s; twip_inputs in = {0}; twip_outputs o; double acc =
     return {"python_us_per_step": python_us, "c_ns_per_step": c_ns, "c_compiler": cc}
 
 
+LATENCY_C = r"""
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <stdlib.h>
+#include <time.h>
+#include "twip_controller.h"
+#define NBINS 200000  /* 1 ns bins up to 200 us; longer calls are counted beyond the last bin */
+static unsigned long long hist[NBINS], timer_hist[NBINS];
+static long long since(const struct timespec *a, const struct timespec *b) {
+    return (long long)(b->tv_sec - a->tv_sec) * 1000000000LL + (long long)(b->tv_nsec - a->tv_nsec);
+}
+static long long quantile(const unsigned long long *h, unsigned long long total, double q) {
+    unsigned long long need = (unsigned long long)(q * (double)total), seen = 0; long long i;
+    if (need < 1) need = 1;
+    for (i = 0; i < NBINS; ++i) { seen += h[i]; if (seen >= need) return i; }
+    return NBINS;
+}
+int main(int argc, char **argv) {
+    long calls = argc > 1 ? atol(argv[1]) : 10000000L, k; int n, j = 0;
+    double r[2], *rows, acc = 0.0; long long ns, worst = 0, timer_worst = 0; unsigned long long beyond = 0;
+    twip_state s; twip_inputs in; twip_outputs o; struct timespec a, b;
+    if (fread(&n, sizeof n, 1, stdin) != 1 || n < 1 || fread(r, sizeof r[0], 2, stdin) != 2) return 2;
+    rows = malloc(sizeof(double) * 11 * (size_t)n);  /* set-up, before any timing */
+    if (!rows || fread(rows, sizeof(double), 11 * (size_t)n, stdin) != 11 * (size_t)n) return 3;
+    for (k = 0; k < 1000000; ++k) {  /* the timer's own cost: two clock reads back to back */
+        clock_gettime(CLOCK_MONOTONIC, &a); clock_gettime(CLOCK_MONOTONIC, &b);
+        ns = since(&a, &b); if (ns < NBINS) timer_hist[ns]++; if (ns > timer_worst) timer_worst = ns;
+    }
+    twip_reset(&s, (TWIP_REAL)r[0], (TWIP_REAL)r[1]);
+    for (k = 0; k < calls; ++k) {
+        const double *x = rows + 11 * j;
+        in.v_ref = (TWIP_REAL)x[0]; in.yaw_rate_ref = (TWIP_REAL)x[1];
+        in.wheel_angle[0] = x[2]; in.wheel_angle[1] = x[3];
+        in.pitch = (TWIP_REAL)x[4]; in.pitch_rate = (TWIP_REAL)x[5]; in.yaw_rate = (TWIP_REAL)x[6];
+        in.imu_ax = (TWIP_REAL)x[7]; in.imu_az = (TWIP_REAL)x[8];
+        in.torque[0] = (TWIP_REAL)x[9]; in.torque[1] = (TWIP_REAL)x[10];
+        clock_gettime(CLOCK_MONOTONIC, &a);
+        twip_step(&s, &in, &o);
+        clock_gettime(CLOCK_MONOTONIC, &b);
+        ns = since(&a, &b);
+        if (ns < NBINS) hist[ns]++; else beyond++;
+        if (ns > worst) worst = ns;
+        acc += (double)o.torque[0] + (double)o.fault;
+        if (++j == n) { j = 0; twip_reset(&s, (TWIP_REAL)r[0], (TWIP_REAL)r[1]); }
+    }
+    {
+    unsigned long long total = (unsigned long long)calls;
+    printf("%ld %lld %lld %lld %lld %llu %lld %lld %.17g\n", calls, quantile(hist, total, 0.5),
+           quantile(hist, total, 0.99), quantile(hist, total, 0.9999), worst, beyond,
+           quantile(timer_hist, 1000000ULL, 0.5), timer_worst, acc);
+    }
+    free(rows);
+    return 0;
+}
+"""
+"""Times every ``twip_step`` call (``CLOCK_MONOTONIC`` around it) over ``argv[1]`` calls of a
+recorded input sequence replayed in a loop (reset at each replay), into 1 ns histogram bins;
+prints calls, median, p99, p99.99, max (ns), the count beyond the histogram, the timer pair's own
+median and max, and a checksum that keeps the calls alive."""
+
+ALLOCATORS = ("malloc", "calloc", "realloc", "free", "aligned_alloc", "posix_memalign",
+              "valloc", "memalign", "alloca", "sbrk", "mmap")
+"""Symbols a real-time step must not call."""
+
+
+def realistic_inputs(duration=8.0, seed=0):
+    """``(rows (n, 11), initial wheel rates (2,))``: what the proposed law read on the paper's
+    acceleration ice under ``realistic_sensors()`` (full plant), in ``FrozenController.step``'s
+    order; the latency benchmark replays it."""
+    from twipjax.dynamics.sensors import realistic_sensors
+    from twipjax.scenarios import paper_scenario
+
+    robot = paper_robot()
+    data, _ = paper_scenario("acceleration", robot, duration=duration)
+    ctrl = paper_controller("proposed")
+    traj = jax.jit(lambda: sim.simulate("full", data.initial_state, data.reference, robot,
+                                        data.surface, ctrl, realistic_sensors(),
+                                        jax.random.PRNGKey(seed)))()
+    m = jax.tree.map(lambda x: np.asarray(x, np.float64), traj.measurement)
+    rows = np.column_stack([np.asarray(traj.v_ref, np.float64),
+                            np.asarray(traj.yaw_rate_ref, np.float64), m.encoder[:, 0],
+                            m.encoder[:, 1], m.pitch, m.pitch_rate, m.yaw_rate, m.imu_acc[:, 0],
+                            m.imu_acc[:, 1], m.motor_torque[:, 0], m.motor_torque[:, 1]])
+    return rows, np.asarray(data.initial_state.qd[5:7], np.float64)
+
+
+def step_symbols(cc, header: str, directory: Path, real: str = "double") -> dict:
+    """What the compiled step needs from outside: the undefined symbols of an object file holding
+    ``twip_reset`` and ``twip_step`` (``nm -u``), whether any is an allocator, and the step's
+    stack frame from ``-fstack-usage`` (bytes)."""
+    d = Path(directory)
+    (d / "twip_controller.h").write_text(header)
+    (d / "step.c").write_text('#include "twip_controller.h"\n'
+                              "void twip_step_export(twip_state *s, const twip_inputs *in, "
+                              "twip_outputs *o) { twip_step(s, in, o); }\n"
+                              "void twip_reset_export(twip_state *s) { twip_reset(s, 0, 0); }\n")
+    flags = ["-DTWIP_REAL=float"] if real == "float" else []
+    subprocess.run([cc, "-std=c99", "-O2", "-fstack-usage", *flags, "-c", str(d / "step.c"), "-o",
+                    str(d / "step.o")], check=True, cwd=d)
+    nm = shutil.which("nm")
+    undefined = (sorted(line.split()[-1] for line in subprocess.run(
+        [nm, "-u", str(d / "step.o")], capture_output=True, text=True, check=True).stdout.split("\n")
+        if line.strip()) if nm else None)
+    stack = None
+    su = d / "step.su"
+    if su.exists():
+        for line in su.read_text().splitlines():
+            if "twip_step_export" in line:
+                stack = int(line.split("\t")[1])
+    allocating = None if undefined is None else sorted(
+        u for u in undefined if u.lstrip("_") in ALLOCATORS)
+    return {"undefined_symbols": undefined, "allocators_called": allocating,
+            "step_stack_bytes": stack}
+
+
+def bench_latency_distribution(c_calls=10_000_000, python_calls=100_000, duration=8.0):
+    """Latency distribution of one control period on realistic-sensor inputs (``duration`` s of
+    them, replayed): the C step (double and float builds, ``c_calls`` timed calls each) and
+    ``FrozenController.step`` (``python_calls``), median / p99 / p99.99 / max; and the allocation
+    check of :func:`step_symbols`."""
+    rows, rates = realistic_inputs(duration)
+    ctrl = FrozenController.paper("proposed")
+    ctrl.reset(*rates)
+    times = np.empty(python_calls, np.int64)
+    clock = time.perf_counter_ns
+    j = 0
+    for k in range(python_calls):
+        row = rows[j]
+        t0 = clock()
+        ctrl.step(*row)
+        times[k] = clock() - t0
+        j += 1
+        if j == len(rows):
+            j = 0
+            ctrl.reset(*rates)
+    q = np.percentile(times, [50, 99, 99.99])
+    out = {"inputs": f"paper acceleration ice, realistic_sensors(), proposed law, {duration:g} s "
+                     f"({len(rows)} periods, replayed in a loop)",
+           "python": {"calls": python_calls, "median_ns": float(q[0]), "p99_ns": float(q[1]),
+                      "p99_99_ns": float(q[2]), "max_ns": int(times.max()),
+                      "timer": "time.perf_counter_ns around each call"},
+           "c": {}}
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc:
+        header = c_header(ctrl.config)
+        payload = np.int32(len(rows)).tobytes() + rates.tobytes() + np.ascontiguousarray(rows).tobytes()
+        for real in ("double", "float"):
+            with tempfile.TemporaryDirectory() as d:
+                Path(d, "twip_controller.h").write_text(header)
+                Path(d, "lat.c").write_text(LATENCY_C)
+                flags = ["-DTWIP_REAL=float"] if real == "float" else []
+                subprocess.run([cc, "-std=c99", "-O2", *flags, str(Path(d, "lat.c")), "-lm", "-o",
+                                str(Path(d, "lat"))], check=True)
+                res = subprocess.run([str(Path(d, "lat")), str(c_calls)], input=payload,
+                                     capture_output=True, check=True)
+                f = res.stdout.decode().split()
+                out["c"][real] = {"calls": int(f[0]), "median_ns": int(f[1]), "p99_ns": int(f[2]),
+                                  "p99_99_ns": int(f[3]), "max_ns": int(f[4]),
+                                  "beyond_200us": int(f[5]), "timer_pair_median_ns": int(f[6]),
+                                  "timer_pair_max_ns": int(f[7]),
+                                  "timer": "clock_gettime(CLOCK_MONOTONIC) before and after each "
+                                           "call; the timer pair's own cost is included"}
+                out["c"][real]["allocation_check"] = step_symbols(cc, header, Path(d), real)
+        out["c_compiler"] = cc
+    for name, r in [("python", out["python"]), *out["c"].items()]:
+        print(f"latency {name}: median {r['median_ns']:.0f} ns, p99 {r['p99_ns']:.0f}, "
+              f"p99.99 {r['p99_99_ns']:.0f}, max {r['max_ns']} ns over {r['calls']} calls", flush=True)
+    return out
+
+
 def _finite(obj):
     """``obj`` with every non-finite float replaced by None (recursively)."""
     if isinstance(obj, dict):
@@ -430,6 +600,8 @@ def main(argv=None):
         results["tuning_to_fixed_loss"] = bench_tuning(args.quick, args.tune_target)
     results["native_mujoco"] = bench_native(2000 if args.quick else 20000)
     results["frozen_latency"] = bench_latency(20000 if args.quick else 200000)
+    results["step_latency"] = bench_latency_distribution(
+        *((100_000, 10_000, 2.0) if args.quick else (10_000_000, 100_000, 8.0)))
     if args.tune_summary:
         t = read_json(args.tune_summary)
         results["tuning"] = {
@@ -465,6 +637,7 @@ def main(argv=None):
                          "fraction_of_bandwidth": r["env_steps_per_s"] * r["bytes_per_env_step"] / peaks[1]})
         results["roofline"] = {"fp32_peak_flops": peaks[0], "bandwidth_bytes_per_s": peaks[1],
                                "rows": roof}
+    results["load_average_1_5_15_end"] = [round(x, 2) for x in os.getloadavg()]
     args.out.mkdir(parents=True, exist_ok=True)
     # JSON has no NaN: the unrolled rows' flops (and a failed cost analysis) are written as null
     atomic_write_json(args.out / "benchmark.json", _finite(results))

@@ -28,6 +28,18 @@ def test_quick_benchmark_writes_its_schema(tmp_path):
     assert [g["plant"] for g in doc["gradient_full"]] == ["full"]  # through the full model
     assert doc["ratios"]["full_grad_over_forward_time"][0] > 0
     assert doc["frozen_latency"]["python_us_per_step"] > 0
+    lat = doc["step_latency"]
+    assert lat["python"]["calls"] == 10_000 and "2 s (2000 periods" in lat["inputs"]
+    for r in [lat["python"], *lat["c"].values()]:  # a distribution, in order
+        assert 0 < r["median_ns"] <= r["p99_ns"] <= r["p99_99_ns"] <= r["max_ns"]
+    assert set(lat["c"]) == {"double", "float"}
+    for real, r in lat["c"].items():
+        assert r["calls"] == 100_000 and r["timer_pair_median_ns"] <= r["median_ns"]
+        check = r["allocation_check"]
+        assert check["allocators_called"] == [], (real, check)  # the step allocates nothing
+        assert set(check["undefined_symbols"]) <= {"sin", "cos", "sincos", "sinf", "cosf", "sincosf",
+                                                   "floor", "fabs", "fabsf"}, check
+        assert 0 < check["step_stack_bytes"] < 4096
     assert doc["dtype"] == "float32" and "scenario" in doc
     assert set(doc["ratios"]) >= {"analytic_longitudinal_over_native_mujoco",
                                   "grad_over_forward_time_per_env_step"}
