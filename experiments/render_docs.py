@@ -347,7 +347,7 @@ def render_bench_closed_loop(family: str) -> str:
 
 def render_bench_gradient(family: str) -> str:
     """Gradient cost rows (``value_and_grad`` time over forward time) of ``family``'s runs."""
-    docs = bench_docs(family)
+    docs = [d for d in bench_docs(family) if d[0] == BENCHMARK_FILES[family][0]]
     if not docs:
         return "not measured"
     lines = ["| device | plant | batch | remat | forward env-steps/s | value_and_grad env-steps/s | "
@@ -405,6 +405,31 @@ def render_bench_other(family: str) -> str:
     return "\n".join(lines)
 
 
+def render_bench_latency(family: str) -> str:
+    """The control step's latency distribution and allocation check of ``family``'s plain run."""
+    docs = [d for d in bench_docs(family) if d[0] == BENCHMARK_FILES[family][0]]
+    if not docs or "step_latency" not in docs[0][1]:
+        return "not measured"
+    doc = docs[0][1]
+    lat = doc["step_latency"]
+    us = lambda ns: f"{ns / 1000:.2f} µs" if ns >= 1000 else f"{ns:.0f} ns"  # noqa: E731
+    lines = [f"Measured on {machine_of(doc)}; inputs: {lat['inputs']}.", "",
+             "| runtime | calls | median | p99 | p99.99 | max |", "|---|---|---|---|---|---|"]
+    rows = [("`FrozenController.step` (CPython)", lat["python"])]
+    rows += [(f"C `twip_step`, `TWIP_REAL` {real}", r) for real, r in lat.get("c", {}).items()]
+    for name, r in rows:
+        lines.append(f"| {name} | {grouped(r['calls'])} | {us(r['median_ns'])} | {us(r['p99_ns'])} | "
+                     f"{us(r['p99_99_ns'])} | {us(r['max_ns'])} |")
+    for real, r in lat.get("c", {}).items():
+        chk = r["allocation_check"]
+        lines += ["", f"C {real}: the timer pair alone costs {r['timer_pair_median_ns']} ns (median, "
+                  f"included above); the step's object file calls "
+                  f"{', '.join(f'`{u}`' for u in chk['undefined_symbols']) or 'nothing'} "
+                  f"({'no allocator' if not chk['allocators_called'] else chk['allocators_called']}); "
+                  f"its stack frame is {chk['step_stack_bytes']} bytes."]
+    return "\n".join(lines)
+
+
 TUNING_FILES = {"cpu": "tuning_cpu.json", "gpu": "tuning_gpu.json"}
 """The committed ``tuning_benchmark.py`` outputs, per device family."""
 
@@ -456,6 +481,7 @@ RENDERERS = {
     "bench_closed_loop": render_bench_closed_loop,
     "bench_gradient": render_bench_gradient,
     "bench_other": render_bench_other,
+    "bench_latency": render_bench_latency,
     "tuning": render_tuning,
 }
 """Renderer of each block kind; a block ``kind:argument`` calls ``RENDERERS[kind](argument)``."""
