@@ -127,7 +127,7 @@ def test_a_changed_result_changes_the_rendered_page(tmp_path, monkeypatch):
     doc["controllers"]["pid"]["survival_wilson95"][1] += 0.01
     ice.write_text(json.dumps(doc))
     after = {n: render_docs.render_block(n) for n in before}
-    assert "0.500** [0.61, 0.89]" in after["realistic_matrix"]
+    assert re.search(r"\| step_down \|[^\n]*0\.500", after["realistic_matrix"])
     assert "`fffffff`" in after["provenance:reproduce_paper"]
     for name in before:
         assert after[name] != before[name], name

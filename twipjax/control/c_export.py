@@ -17,9 +17,10 @@ K_P_v, K_I_v, eta*) at the period's V = r ω̄ and μ̂, with the interpolation 
 Precision: ``TWIP_REAL`` (every constant, state and intermediate) is ``double`` unless defined
 before the include; ``-DTWIP_REAL=float`` builds the single-precision runtime for an MCU's FPU
 (``TWIP_SIN``/``TWIP_COS``/``TWIP_FABS`` become ``sinf``/``cosf``/``fabsf``; literals are typed by
-``TWIP_C``; it compiles clean under ``-Wdouble-promotion -Wconversion``). The encoder angles, their last readings and
-their increments are ``TWIP_ANGLE`` = ``double`` in every build, so the unwrapping stays exact
-far from zero; each increment is converted to ``TWIP_REAL`` once it is small.
+``TWIP_C``; it compiles clean under ``-Wdouble-promotion -Wconversion``). The encoder angles,
+their last readings and their increments are ``TWIP_ANGLE`` = ``double`` in every build, so the
+unwrapping stays exact far from zero; each increment is converted to ``TWIP_REAL`` once it is
+small.
 
 ``out.fault`` is 0, or latched until ``twip_reset``: 1 non-finite input (or wheel rate), 2 pitch
 beyond the fall angle, 3 encoder jump (a reconstructed wheel speed above ``max_wheel_speed``;
