@@ -255,6 +255,8 @@ def render_readme_results(_: str = "") -> str:
     judged = [r["agrees_with_paper"] for r in out["results"] if r["agrees_with_paper"] is not None]
     mc = load(RESULTS / "monte_carlo" / "summary.json")
     surv = {c: mc["controllers"][c]["survival_rate"] for c in CONTROLLERS}
+    ice = {s: load(RESULTS / "monte_carlo_paper_ice" / s / "summary.json")
+           for s in ("acceleration", "deceleration")}
     tune = load(RESULTS / "tune" / "summary.json")
     held = tune["held_out"]
     tol = load(RESULTS / "sensor_tolerance" / "tolerance.json")
@@ -278,6 +280,10 @@ def render_readme_results(_: str = "") -> str:
          f"encoder resolution decides mtte (cliff {cliff:,.0f} counts/rev)".replace(",", " ")),
         (f"Monte-Carlo, {grouped(mc['samples'])} random surfaces", "docs/guide/monte_carlo.md",
          "survival " + " / ".join(f"{c} {surv[c]:.3f}" for c in CONTROLLERS)),
+        ("The paper's ice under model and sensor uncertainty",
+         "docs/guide/reproduction.md#the-papers-ice-under-model-and-sensor-uncertainty",
+         "; ".join(f"{s}: " + " / ".join(f"{c} {ice[s]['controllers'][c]['survival_rate']:.3f}"
+                                        for c in CONTROLLERS) for s in ice)),
         ("Gradient tuning, held out", "docs/guide/tuning.md",
          f"tuned {held['tuned']['survival_rate']:.3f} against the paper's "
          f"{held['paper']['survival_rate']:.3f} ({grouped(held['paper']['samples'])} surfaces)"),
