@@ -292,6 +292,11 @@ def main(argv=None):
             print(f"{name:13s} " + " ".join(
                 f"{cells[m]['survival']:6.3f} [{cells[m]['survival_ci95'][0]:.2f}, "
                 f"{cells[m]['survival_ci95'][1]:.2f}]" for m in reproduce.CONTROLLERS))
+        cells = {r["controller"]: r for r in ungated}
+        print(f"{'(ungated)':13s} " + " ".join(
+            f"{cells[m]['survival']:6.3f} [{cells[m]['survival_ci95'][0]:.2f}, "
+            f"{cells[m]['survival_ci95'][1]:.2f}]" for m in reproduce.CONTROLLERS)
+            + "  step_down, simple attitude filter")
     print(f"simulation {sim_seconds:.1f} s (compile included), realistic trials "
           f"{realistic_seconds:.1f} s, total {time.time() - started:.1f} s; wrote {args.out}")
 

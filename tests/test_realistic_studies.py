@@ -108,6 +108,7 @@ def test_main_job_realistic_matrix(tmp_path, capsys):
                for c in doc["realistic_ungated_attitude"])
     printed = capsys.readouterr().out
     assert "realistic sensors (4 seeded trials per cell)" in printed
+    assert "step_down, simple attitude filter" in printed
     assert doc["configuration"]["realistic_sensors"]["counts_per_rev"] == 4096.0
     assert np.isfinite(doc["realistic_wall_time_s"])
 
