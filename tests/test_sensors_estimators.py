@@ -257,6 +257,13 @@ def test_gated_filter_integrates_the_gyro_alone_when_the_gate_is_closed(key):
     plain = float(attitude_filter(prev, rate, force, tau, DT))
     assert plain == float(gamma * (prev + rate * DT) + (1 - gamma) * accelerometer_pitch(force))
     assert float(attitude_filter(prev, rate, force, tau, DT, 1.0)) == plain  # bit for bit
+    # also where γ < 1/2 (τ_a < dt), where 1 − (1 − γ)·1 rounds differently from γ: w = 1 is γ itself
+    fast = 1e-4
+    g_fast = fast / (fast + DT)
+    assert 1.0 - (1.0 - g_fast) != g_fast
+    far = jnp.asarray(-1.0)  # an estimate far from the accelerometer's tilt, so the ulp shows
+    assert float(attitude_filter(far, rate, force, fast, DT, 1.0)) == float(
+        g_fast * (far + rate * DT) + (1 - g_fast) * accelerometer_pitch(force))
     assert float(attitude_filter(prev, rate, force, tau, DT, 0.0)) == pytest.approx(
         float(prev + rate * DT), abs=1e-15)  # the gyro alone
     half = float(attitude_filter(prev, rate, force, tau, DT, 0.5))
