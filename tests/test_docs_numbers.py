@@ -552,3 +552,53 @@ def test_yaw_gain_figures_match_tune_full_and_yaw_heldout_json():
         runs = [r for r in doc["mjx"] if r["controller"] == column]
         assert len(runs) == 4 and not any(r["fell"] for r in runs)
         assert matches(max(r["max_abs_pitch_deg"] for r in runs), peak)
+
+
+def test_robot_parameter_table_is_paper_robot():
+    """The defaults table of the models page prints ``paper_robot()``'s values."""
+    from twipjax.dynamics.params import paper_robot
+
+    robot = paper_robot()
+    rows = {r[0]: r[1] for r in table_rows("| field | value | reasoning |")}
+    fields = {"`I_pitch` (I₂)": ["I_pitch"], "`I_roll`, `I_yaw`": ["I_roll", "I_yaw"],
+              "`J_wheel` (J_W)": ["J_wheel"], "`K_wheel`": ["K_wheel"], "`track`": ["track"],
+              "`torque_max`": ["torque_max"], "`g`": ["g"]}
+    assert set(rows) == set(fields)
+    for label, names in fields.items():
+        printed = re.findall(NUMBER, rows[label])
+        assert len(printed) == len(names), (label, printed)
+        for name, p in zip(names, printed):
+            assert matches(getattr(robot, name), p), (label, name, p)
+    text = section("models")
+    table2 = quoted(text, r"\(m_B {N} kg, m_W {N} kg, l {N} m, l_IMU {N} m,\s+r {N} m, ω̇_max {N} "
+                          r"rad/s²\)")
+    for name, p in zip(("m_body", "m_wheel", "l", "l_imu", "r", "wheel_acc_max"), table2):
+        assert matches(getattr(robot, name), p), (name, p)
+
+
+def test_scenario_table_matches_the_scenarios(paper_grid_run):
+    """The reproduction page's scenario table: the ice spans and the step of
+    ``outcomes.json``'s configuration, and the step's edge time and flight of the ideal run."""
+    import numpy as np
+
+    from twipjax.scenarios import STEP_HEIGHT
+
+    doc = json.loads((RESULTS / "reproduce_paper" / "outcomes.json").read_text())
+    scen = doc["configuration"]["scenarios"]
+    rows = {r[0].strip("`"): r[1:] for r in table_rows("| scenario | surface | reference |")}
+    assert set(rows) == set(scen)
+    for name in ("acceleration", "deceleration"):
+        (a, b, lane), = scen[name]["ice"]
+        lo, hi = re.search(r"ice ([\d.]+)–([\d.]+) m", rows[name][0]).groups()
+        assert (float(lo), float(hi), lane) == (a, b, "both")
+    assert scen["solo_wheel"]["ice"] == [[1.0, 4.0, "left"]] and "left wheel only" in rows[
+        "solo_wheel"][0]
+    height, edge, reached, flight = quoted(rows["step_down"][0], r"a {N} m step at {N} m "
+                                                                 r"\(reached at {N} s, {N} ms airborne\)")
+    assert matches(STEP_HEIGHT, height) and matches(scen["step_down"]["step_x"], edge)
+    cases, _, traj = paper_grid_run
+    i = cases.index(("step_down", "proposed"))
+    t = np.asarray(traj.t[i])
+    air = np.flatnonzero(np.asarray(traj.normal_force[i]) <= 0)
+    assert matches(t[np.argmax(np.asarray(traj.x[i]) >= float(edge))], reached)
+    assert int(flight) == len(air) and air[-1] - air[0] + 1 == len(air)  # one flight
