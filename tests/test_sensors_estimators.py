@@ -90,10 +90,27 @@ def test_noise_comes_from_the_key_and_delay_picks_previous(key):
     np.testing.assert_array_equal(mixed.pitch, a.pitch)
     np.testing.assert_array_equal(mixed.encoder, a.encoder)  # 3 back: the initial copies of a
     np.testing.assert_array_equal(mixed.motor_torque, b.motor_torque)
-    biased, _ = measure(kin, P, IDEAL_SENSORS._replace(gyro_bias=0.01, torque_bias=0.5), key,
-                        init_sensor_state(kin, IDEAL_SENSORS._replace(gyro_bias=0.01)), DT)
+    biased, _ = measure(kin, P, IDEAL_SENSORS._replace(gyro_bias=0.01, torque_bias=0.5, pitch_bias=0.02),
+                        key, init_sensor_state(kin, IDEAL_SENSORS._replace(gyro_bias=0.01)), DT)
     assert float(biased.pitch_rate - kin.pitch_rate) == pytest.approx(0.01)
+    assert float(biased.pitch - kin.pitch) == pytest.approx(0.02)
     np.testing.assert_allclose(biased.motor_torque - kin.wheel_torque, 0.5)
+    # each channel draws its own noise: the two wheels' torques, the two gyros, a_x and a_z
+    noisy = IDEAL_SENSORS._replace(torque_noise=0.1, gyro_noise=0.1, accel_noise=0.1)
+    m, _ = measure(kin, P, noisy, key, init_sensor_state(kin, noisy), DT)
+    exact = ideal_measurement(kin, P)
+    for noise in (m.motor_torque - exact.motor_torque, m.imu_acc - exact.imu_acc,
+                  jnp.stack([m.pitch_rate - exact.pitch_rate, m.yaw_rate - exact.yaw_rate])):
+        assert np.all(np.asarray(noise) != 0.0) and float(noise[0]) != float(noise[1])
+    # ... with the configured spreads (4000 draws: the sample σ within 10 %)
+    draws = jax.jit(jax.vmap(lambda k: measure(kin, P, noisy, k, init_sensor_state(kin, noisy), DT)[0]))(
+        jax.random.split(key, 4000))
+    for reading, ideal_value in ((draws.motor_torque, exact.motor_torque), (draws.imu_acc, exact.imu_acc),
+                                 (draws.pitch_rate, exact.pitch_rate), (draws.yaw_rate, exact.yaw_rate)):
+        np.testing.assert_allclose(np.std(np.asarray(reading - ideal_value), axis=0), 0.1, rtol=0.1)
+    # the torque sensor's gain error scales the true torque: (1 + e) τ
+    gain, _ = measure(kin, P, IDEAL_SENSORS._replace(torque_gain_error=0.1), key, st, DT)
+    np.testing.assert_allclose(gain.motor_torque, 1.1 * np.asarray(exact.motor_torque), rtol=1e-15)
 
 
 def _standstill(pitch=0.0):
@@ -246,6 +263,8 @@ def test_accelerometer_trust_gate_is_flat_then_linear_then_closed():
     assert trust(P.g + 2.0) == 0.0 and trust(0.0) == 0.0 and trust(40.0) == 0.0  # fall, spike
     assert trust(0.0, gate=0.0) == 1.0 and trust(40.0, gate=0.0) == 1.0  # no gate: always
     assert trust(P.g + 3.0, gate=8.0) == 1.0 and trust(P.g + 6.0, gate=8.0) == 0.5  # scales with G
+    assert trust(P.g + 0.5, gate=0.5) == 0.0  # a gate below 1 m/s² gates too
+    assert trust(P.g + 0.375, gate=0.5) == pytest.approx(0.5, abs=1e-12)
 
 
 def test_gated_filter_integrates_the_gyro_alone_when_the_gate_is_closed(key):
