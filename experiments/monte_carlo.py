@@ -4,6 +4,7 @@
         [--controllers pid,mtte,proposed] [--robot robot.json] [--controller-params frozen.json]
         [--backend analytic] [--plant longitudinal|full] [--seed S] [--chunk-size C]
         [--distributions dist.json] [--set field=value ...] [--x64]
+        [--coordinator HOST:PORT --num-processes N --process-id I]
 
 One jit, ``vmap`` over the samples of a chunk, the chunk's index array sharded over all local
 devices (``jax.sharding``). Each finished chunk is written atomically (temporary file, fsync,
@@ -35,6 +36,18 @@ already on disk), ``env_steps_per_s`` (``env_steps`` per second of run time, com
 the first chunk; null when this invocation simulated nothing), ``run_time_s`` (that run time),
 ``wall_time_s`` (the whole invocation), ``peak_host_rss_mb`` (the process's peak resident memory,
 10⁶ bytes), ``devices``, ``config``, ``config_hash`` and ``provenance``.
+
+Across processes and hosts (``experiments/_multiprocess.py``: the three flags, or a detected
+SLURM / Open MPI / Kubernetes job): chunk ``c`` belongs to process ``c mod N`` and each process
+runs its chunks on its local devices, so a sample's outcome is the same bits for any number of
+processes with the same local device count (the chunk layout in ``run.json`` must match). DIR
+must be one shared filesystem. Process 0 checks or writes ``run.json``; the others then check
+it against their own configuration and layout, and any process's error stops all of them. Each
+process checks its own chunks on disk and computes the missing ones (a resume after any process,
+or all, were killed); after a barrier, process 0 reads every chunk back from disk, each checked
+against its SHA-256, and writes summary.json, samples.npz and the figures once. Its
+``env_steps`` sums every process's new samples and ``run_time_s`` is the longest process's run
+time; ``processes`` (N) and the global ``devices`` are recorded only when N > 1.
 """
 
 from __future__ import annotations
@@ -52,6 +65,7 @@ import numpy as np
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).parent))
+import _multiprocess as mpr  # noqa: E402
 from _common import (  # noqa: E402
     load_robot,
     provenance,
@@ -70,6 +84,7 @@ from twipjax.jsonio import (  # noqa: E402
     with_checksum,
 )
 from twipjax.optimize import monte_carlo as mc  # noqa: E402
+from twipjax.optimize.multiprocess import process_chunks  # noqa: E402
 from twipjax.scenarios import stack  # noqa: E402
 
 SCHEMA = "twipjax.monte_carlo"
@@ -104,9 +119,11 @@ def parse_args(argv):
     ap.add_argument("--max-chunks", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--no-figures", action="store_true")
     add_check_argument(ap, COMMITTED / "monte_carlo" / "summary.json")
+    mpr.add_arguments(ap)
     args = ap.parse_args(argv)
     if args.samples <= 0 or args.chunk_size <= 0:
         ap.error("--samples and --chunk-size must be positive")
+    mpr.validate(ap, args)
     return args
 
 
@@ -262,11 +279,53 @@ def peak_host_rss_mb() -> float | None:
     return kb * 1024 / 1e6 if sys.platform.startswith("linux") else kb / 1e6
 
 
+def check_manifest(manifest: Path, out: Path, digest: str, chunk: int, layout: dict, config,
+                   write: bool) -> None:
+    """Refuse ``DIR/run.json`` if it describes another run or chunk layout (``SystemExit``);
+    ``write``: write it when absent (process 0; the others only read it)."""
+    mismatch = (f"; this invocation's chunk is {chunk} samples (--chunk-size "
+                f"{layout['chunk_size_arg']} on {layout['devices']} device(s)). Chunk files are "
+                f"indexed by chunk number, so resume with the same --chunk-size and device "
+                f"count, or use another --out")
+    if manifest.exists():
+        try:
+            previous = verify_checksum(read_json(manifest), str(manifest))
+        except ValueError as e:
+            raise SystemExit(f"{e}; cannot tell which run {out} holds: use another --out, or "
+                             "delete it to start over") from None
+        if previous.get("config_hash") != digest:
+            raise SystemExit(f"{out} holds a run with a different configuration "
+                             f"({previous.get('config_hash')} != {digest}); use another --out")
+        before = previous.get("layout", {}).get("chunk_size")
+        if before is not None and before != chunk:
+            old = previous["layout"]
+            raise SystemExit(f"{out} holds chunks of {before} samples (--chunk-size "
+                             f"{old.get('chunk_size_arg')} on {old.get('devices')} device(s))"
+                             + mismatch)
+    elif write:
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(manifest, with_checksum({"schema": SCHEMA + ".run", "version": 1,
+                                                   "config_hash": digest, "config": config,
+                                                   "layout": layout}))
+    else:
+        raise SystemExit(f"{manifest}: missing after process 0 checked it; is {out} one shared "
+                         "filesystem for every process?")
+
+
 def main(argv=None):
     t_start = time.time()
     args = parse_args(argv)
+    cluster = mpr.start(args)  # before anything touches a JAX backend
+    multi = cluster.num_processes > 1
     jax.config.update("jax_enable_x64", bool(args.x64))
-    config, dist, robot, ctrls = resolve(args)
+    try:
+        config, dist, robot, ctrls = resolve(args)
+        error = None
+    except ValueError as e:
+        if not multi:
+            raise
+        error = f"ValueError: {e}"
+    cluster.agree("mc/resolve", error)
     names = config["controllers"]
     ftype = jnp.float64 if args.x64 else jnp.float32
     ctrls = jax.tree.map(lambda x: jnp.asarray(x) if np.asarray(x).dtype.kind in "iub"
@@ -286,45 +345,40 @@ def main(argv=None):
     per_device, chunk, n_chunks = chunk_layout(args.samples, args.chunk_size, len(devices))
     layout = {"chunk_size": chunk, "per_device": per_device, "devices": len(devices),
               "chunk_size_arg": args.chunk_size}
-    mismatch = (f"; this invocation's chunk is {chunk} samples (--chunk-size {args.chunk_size} "
-                f"on {len(devices)} device(s)). Chunk files are indexed by chunk number, so "
-                f"resume with the same --chunk-size and device count, or use another --out")
-    if manifest.exists():
+    # Process 0 checks (or writes) run.json; then the others check it against their own
+    # configuration and layout. Any error stops every process.
+    error = None
+    if cluster.leader:
         try:
-            previous = verify_checksum(read_json(manifest), str(manifest))
-        except ValueError as e:
-            raise SystemExit(f"{e}; cannot tell which run {out} holds: use another --out, or "
-                             "delete it to start over") from None
-        if previous.get("config_hash") != digest:
-            raise SystemExit(f"{out} holds a run with a different configuration "
-                             f"({previous.get('config_hash')} != {digest}); use another --out")
-        before = previous.get("layout", {}).get("chunk_size")
-        if before is not None and before != chunk:
-            old = previous["layout"]
-            raise SystemExit(f"{out} holds chunks of {before} samples (--chunk-size "
-                             f"{old.get('chunk_size_arg')} on {old.get('devices')} device(s))"
-                             + mismatch)
-    else:
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(manifest, with_checksum({"schema": SCHEMA + ".run", "version": 1,
-                                                   "config_hash": digest, "config": config,
-                                                   "layout": layout}))
+            check_manifest(manifest, out, digest, chunk, layout, config, write=True)
+        except SystemExit as e:
+            if not multi:
+                raise
+            error = str(e)
+    cluster.agree("mc/manifest", error)
+    if not cluster.leader:
+        try:
+            check_manifest(manifest, out, digest, chunk, layout, config, write=False)
+        except SystemExit as e:
+            error = str(e)
+    cluster.agree("mc/manifest_checked", error)
     chunks_dir.mkdir(parents=True, exist_ok=True)
     steps = int(round(args.duration / float(np.asarray(ctrls.dt).reshape(-1)[0])))  # as run_sample
     run = jax.jit(lambda idx: mc.run_chunk(idx, args.seed, dist, robot, ctrls, config["plant"],
                                            args.scenario, args.duration))
+    mine = set(process_chunks(n_chunks, cluster.num_processes, cluster.process_id))
 
     def valid(ci):  # samples of chunk ci with index < --samples
         return min(chunk, args.samples - ci * chunk)
 
-    # Every chunk on disk is checked (SHA-256 of its arrays, its length) before it is counted: a
-    # damaged one is reported and computed again, never used.
+    # Every chunk of this process on disk is checked (SHA-256 of its arrays, its length) before
+    # it is counted: a damaged one is reported and computed again, never used.
     done = []
     survived = np.zeros(len(names), dtype=np.int64)
     seen = 0
     for path in sorted(chunks_dir.glob("chunk_*.npz")):
         i = int(path.stem.split("_")[1])
-        if i >= n_chunks:
+        if i not in mine:
             continue
         try:
             z = load_chunk(path, chunk)
@@ -335,12 +389,13 @@ def main(argv=None):
         done.append(i)
         survived += survivors({k[4:]: z[k] for k in z if k.startswith("out_")}, names, valid(i))
         seen += valid(i)
-    bar = tqdm(total=n_chunks, initial=len(done), desc="monte_carlo", unit="chunk")
+    bar = tqdm(total=len(mine), initial=len(done), unit="chunk",
+               desc=f"monte_carlo[{cluster.process_id}]" if multi else "monte_carlo")
     if seen:
         bar.set_postfix(live_postfix(names, survived, seen))
     run_time = 0.0
     new_samples = 0
-    for ci in range(n_chunks):
+    for ci in sorted(mine):
         if ci in done:
             continue
         if args.max_chunks is not None and new_samples >= args.max_chunks * chunk:
@@ -357,6 +412,41 @@ def main(argv=None):
         bar.set_postfix(live_postfix(names, survived, seen))
         bar.update()
     bar.close()
+    if not multi:
+        finish(args, out, names, config, digest, devices, chunk, n_chunks, steps, new_samples,
+               run_time, t_start)
+        return
+    # Every process's chunks are on disk (or it stopped early): process 0 reads them all back.
+    cluster.publish(f"mc/work/{cluster.process_id}",
+                    json.dumps({"new_samples": new_samples, "run_time_s": run_time}))
+    cluster.barrier("mc/chunks")
+    if not cluster.leader:
+        cluster.barrier("mc/done")
+        result = cluster.read("mc/result")
+        if result:
+            raise SystemExit(f"process 0 failed: {result}")
+        print(f"process {cluster.process_id}: {len(mine) - len(done)} chunk(s) computed, "
+              f"process 0 wrote {out}")
+        return
+    work = [json.loads(cluster.read(f"mc/work/{p}")) for p in range(cluster.num_processes)]
+    result = ""
+    try:
+        finish(args, out, names, config, digest, jax.devices(), chunk, n_chunks, steps,
+               sum(w["new_samples"] for w in work), max(w["run_time_s"] for w in work), t_start,
+               processes=cluster.num_processes)
+    except SystemExit as e:
+        result = str(e) or "failed"
+        raise
+    finally:
+        cluster.publish("mc/result", result)
+        cluster.barrier("mc/done")
+
+
+def finish(args, out, names, config, digest, devices, chunk, n_chunks, steps, new_samples,
+           run_time, t_start, processes=1):
+    """Read every chunk back from disk (each checked against its SHA-256) and write summary.json,
+    samples.npz, the figures and DONE; only print how far it got if a chunk is still missing."""
+    chunks_dir = out / "chunks"
     finished = [i for i in (int(p.stem.split("_")[1]) for p in chunks_dir.glob("chunk_*.npz"))
                 if i < n_chunks]
     if len(finished) < n_chunks:
@@ -381,6 +471,7 @@ def main(argv=None):
         "env_steps_per_s_note": "this invocation's simulated samples (padding included) × "
                                 "controllers × steps per second of run time, compile included "
                                 "in the first chunk",
+        **({"processes": processes} if processes > 1 else {}),
         "devices": [str(d) for d in devices],
         "run_time_s": run_time,
         "wall_time_s": time.time() - t_start,

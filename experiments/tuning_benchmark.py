@@ -3,6 +3,7 @@
     python experiments/tuning_benchmark.py --out DIR [--quick] [--sizes 6,51,501] [--seeds 5]
         [--methods pathwise,zeroth_order,alpha_order,guided_es,pycma_ipop,evosax_cma,evosax_openes]
         [--budget-s W] [--plant full|longitudinal]
+        [--coordinator HOST:PORT --num-processes N --process-id I]
 
 Every method tunes the proposed controller from the paper's values, in the same process on the
 same device, on the same loss (``tuning.batch_loss``: the full plant by default, with its
@@ -35,6 +36,21 @@ yaw-rate reference) at the end of the budget. Per-run results are written atomic
 (max(0.5 × the paper controller's held-out exact loss, the best method's median best held-out
 loss)), every run in the issue's schema, the curves and the checks, and ``DIR/*.png`` the figures.
 Each run's iterates are a function of its seed; where a run stops depends on the wall clock.
+
+Across processes and hosts (``experiments/_multiprocess.py``: the three flags, or a detected
+SLURM / Open MPI / Kubernetes job): every evaluation of R rows (the gradient estimators' rows of
+B examples, an ES population's rows, the held-out loss) is cut into N contiguous blocks
+(``twipjax.optimize.multiprocess.row_block``); each process evaluates its block and the blocks are
+gathered in process order (``process_allgather``), so every process holds the R rows one process
+would have computed and takes the same step; the mean over the rows (the gradient's global mean
+over the example batch) and the population's ranking are computed from them in the same order.
+On XLA:CPU a row's value does not depend on how many rows share its call, so the iterates are
+bit-identical to one process's (tests/test_multiprocess.py: 2 processes, pathwise and guided_es;
+pycma's seed 0 means "from the clock", so pycma_ipop's seed-0 runs differ between any two runs).
+A backend where a row's last bits depended on the call's row count would make the iterates agree
+to float32 rounding instead. The wall time of an iteration is the slowest process's, so every
+process stops and evaluates at the same iterations. DIR must be one shared filesystem; process
+0 writes every file.
 """
 
 from __future__ import annotations
@@ -54,6 +70,7 @@ import optax
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).parent))
+import _multiprocess as mpr  # noqa: E402
 from _common import f32, provenance  # noqa: E402
 
 from twipjax.control.controller import paper_controller  # noqa: E402
@@ -63,6 +80,7 @@ from twipjax.optimize import evolution as evo  # noqa: E402
 from twipjax.optimize import gradient_estimators as ge  # noqa: E402
 from twipjax.optimize import monte_carlo as mc  # noqa: E402
 from twipjax.optimize import tuning as tu  # noqa: E402
+from twipjax.optimize.multiprocess import block_rows, row_block  # noqa: E402
 
 SCHEMA = "twipjax.tuning_benchmark"
 VERSION = 1
@@ -99,7 +117,10 @@ def parse(argv):
     ap.add_argument("--sigma", type=float, default=0.1, help="smoothing / ES scale (unconstrained)")
     ap.add_argument("--lr", type=float, default=0.05, help="Adam learning rate")
     ap.add_argument("--max-iterations", type=int, default=None, help=argparse.SUPPRESS)
+    mpr.add_arguments(ap)
     args = ap.parse_args(argv)
+    mpr.validate(ap, args)
+    args.cluster = mpr.start(args)  # before anything touches a JAX backend
     gpu = jax.default_backend() == "gpu"
     q = args.quick
     defaults = dict(sizes="6" if q else "6,51,501", seeds=1 if q else 5,
@@ -136,7 +157,7 @@ def parse(argv):
 class Problem:
     """One size's jitted evaluators: exact forward and smooth value-and-gradient of R rows."""
 
-    def __init__(self, n_params, args, robot, dist, yaw):
+    def __init__(self, n_params, args, robot, dist, yaw, cluster=mpr.Cluster()):
         shape = SCHEDULE_SHAPES[n_params]
         base = paper_controller("proposed", model=robot, estimator_gradients=0.0)
         if shape is not None:
@@ -181,9 +202,29 @@ class Problem:
             idx, HELDOUT_SEED, dist, robot, controllers(x), plant, duration=h * 1e-3)[1])
         self.args = args
         self.es_cache = {}
+        self.cluster = cluster
+
+    def rows(self, fn, X, idx, seed):
+        """``fn(X, idx, seed)`` over R rows; across N processes each evaluates its block of rows
+        (padded to ``⌈R / N⌉`` with copies of a real row) and the blocks are gathered in order."""
+        c = self.cluster
+        if c.num_processes == 1:
+            return fn(X, idx, seed)
+        r = X.shape[0]
+        block = block_rows(r, c.num_processes)
+        start, _ = row_block(r, c.num_processes, c.process_id)
+        sel = np.minimum(np.arange(start, start + block), r - 1)
+        mine = fn(jnp.asarray(np.asarray(X)[sel]), jnp.asarray(np.asarray(idx)[sel]), seed)
+
+        def gather(v):
+            v = np.asarray(v)
+            return jnp.asarray(c.allgather(v).reshape((-1,) + v.shape[1:])[:r])
+
+        return jax.tree.map(gather, mine)
 
     def warm(self):
-        r, b = self.args.rows, self.args.batch
+        # the shape each call of `rows` evaluates: R rows, or one process's block of them
+        r, b = block_rows(self.args.rows, self.cluster.num_processes), self.args.batch
         X = jnp.broadcast_to(jnp.asarray(self.x0), (r, self.n))
         idx = jnp.zeros((r, b), jnp.int32)
         t0 = time.perf_counter()
@@ -202,7 +243,8 @@ class Problem:
 
     def heldout_loss(self, x):
         X = jnp.broadcast_to(jnp.asarray(x, jnp.float32), (self.args.rows, self.n))
-        vals = [np.asarray(self.forward(X, idx, HELDOUT_SEED)) for idx in self.heldout_idx()]
+        vals = [np.asarray(self.rows(self.forward, X, idx, HELDOUT_SEED))
+                for idx in self.heldout_idx()]
         v = np.concatenate(vals)
         return float(np.mean(v)) if np.all(np.isfinite(v)) else NONFINITE_LOSS
 
@@ -243,12 +285,12 @@ def run_one(problem: Problem, method, seed, args):
                       "wall_s": counter["wall"], "heldout_exact_loss": problem.heldout_loss(point)})
 
     def forward_rows(X, idx):
-        v = problem.forward(jnp.asarray(X, jnp.float32), idx, seed)
+        v = problem.rows(problem.forward, jnp.asarray(X, jnp.float32), idx, seed)
         counter["env"] += ge.env_steps(ge.RolloutCount(forward=X.shape[0]), h, b)
         return v
 
     def gradient_rows(X, idx):
-        loss, g = problem.gradient(jnp.asarray(X, jnp.float32), idx, seed)
+        loss, g = problem.rows(problem.gradient, jnp.asarray(X, jnp.float32), idx, seed)
         counter["env"] += ge.env_steps(ge.RolloutCount(gradient=X.shape[0]), h, b)
         return loss, g
 
@@ -262,8 +304,8 @@ def run_one(problem: Problem, method, seed, args):
             real = chunk.shape[0]
             if real < r:
                 chunk = np.concatenate([chunk, np.repeat(chunk[-1:], r - real, 0)])
-            v = np.asarray(problem.forward(jnp.asarray(chunk), jnp.broadcast_to(base_idx, (r, b)),
-                                           seed))
+            v = np.asarray(problem.rows(problem.forward, jnp.asarray(chunk),
+                                        jnp.broadcast_to(base_idx, (r, b)), seed))
             counter["env"] += ge.env_steps(ge.RolloutCount(forward=real), h, b)
             out.append(v[:real])
         return np.concatenate(out)
@@ -322,7 +364,10 @@ def run_one(problem: Problem, method, seed, args):
             state = es.tell(population, fitness, state)
             x = jnp.asarray(es.mean(state), jnp.float32)
             jax.block_until_ready(x)
-        counter["wall"] += time.perf_counter() - t0
+        dt = time.perf_counter() - t0
+        if problem.cluster.num_processes > 1:  # the slowest process's: all stop alike
+            dt = float(problem.cluster.allgather(np.float64(dt)).max())
+        counter["wall"] += dt
         counter["it"] += 1
         if counter["wall"] >= next_eval[0] or counter["wall"] >= args.budget_s:
             record(x)
@@ -540,11 +585,19 @@ def main(argv=None):
                         bar.update(1)
                         continue
                 pending.append((s, m, path))
+        cluster = args.cluster
+        if cluster.num_processes > 1:  # every process must run the same runs (one shared DIR)
+            mine = json.dumps([p.name for *_, p in pending])
+            cluster.publish(f"tb/pending/{n}/{cluster.process_id}", mine)
+            leader = cluster.read(f"tb/pending/{n}/0")
+            cluster.agree(f"tb/pending_agreed/{n}", None if mine == leader else
+                          f"{runs_dir} shows process {cluster.process_id} other finished runs "
+                          "than process 0: is it one shared filesystem?")
         paper_path = runs_dir / "paper.json"
         if not pending and paper_path.exists():
             paper_loss = read_json(paper_path)["heldout_exact_loss"]
             continue
-        problem = Problem(n, args, robot, dist, yaw)
+        problem = Problem(n, args, robot, dist, yaw, args.cluster)
         problem.heldout_idx()
         compiles[str(n)] = problem.warm()
         t0 = time.perf_counter()
@@ -558,20 +611,27 @@ def main(argv=None):
         tqdm.write(f"n = {n}: compiled {compiles[str(n)]}")
         if paper_loss is None:
             paper_loss = problem.heldout_loss(problem.x0)
-            atomic_write_json(paper_path, {"schema": RUN_SCHEMA + ".paper", "config_hash": digest,
-                                           "heldout_exact_loss": paper_loss,
-                                           "heldout_survival": problem.survival(problem.x0)})
+            paper_survival = problem.survival(problem.x0)
+            if args.cluster.leader:
+                atomic_write_json(paper_path, {"schema": RUN_SCHEMA + ".paper",
+                                               "config_hash": digest,
+                                               "heldout_exact_loss": paper_loss,
+                                               "heldout_survival": paper_survival})
             tqdm.write(f"paper controller: held-out exact loss {paper_loss:.5g}")
         for s, m, path in pending:  # seeds outermost: a load change hits every method alike
             curve, x, log = run_one(problem, m, s, args)
             rec = {"schema": RUN_SCHEMA, "version": VERSION, "config_hash": digest, "method": m,
                    "n_params": n, "seed": s, "device": device, "curve": curve,
                    "heldout_survival": problem.survival(x), "final_x": x.tolist(), "log": log}
-            atomic_write_json(path, rec)
+            if args.cluster.leader:
+                atomic_write_json(path, rec)
             runs.append(rec)
             bar.update(1)
             bar.set_postfix(n=n, method=m, loss=f"{curve[-1]['heldout_exact_loss']:.4g}")
     bar.close()
+    if not args.cluster.leader:
+        print(f"process {args.cluster.process_id}: done; process 0 writes {args.out}")
+        return
     paper = read_json(runs_dir / "paper.json")
     target, best_median, table, groups, checks = summarise(paper["heldout_exact_loss"], runs,
                                                            args.budget_s)

@@ -80,11 +80,13 @@ def paper_grid_run():
 # which overrode this order until 2026-12-17), so the longest-first order keeps one worker from
 # running a long file alone at the end (a simulation of the measured times: 1229 s
 # alphabetically, 1185 s longest first, against 1184 s for a perfect split), and
-# test_tune.py's quick run compiles before test_kill_resume.py's tune test reuses it. Only the
-# order changes, never what runs.
+# test_tune.py's quick run compiles before test_kill_resume.py's tune test reuses it.
+# test_multiprocess.py (measured alone with -n 0 on the 2-core CPU while shared with other jobs
+# at load 6-7: 152 s of wall time, 112 s of CPU in its processes) comes before
+# test_kill_resume.py. Only the order changes, never what runs.
 LONGEST_FILES_FIRST = (
     "test_mjx.py", "test_monte_carlo.py", "test_switching.py", "test_tune.py", "test_tune_full.py",
-    "test_kill_resume.py", "test_tuning_benchmark.py", "test_benchmark.py",
+    "test_multiprocess.py", "test_kill_resume.py", "test_tuning_benchmark.py", "test_benchmark.py",
     "test_worst_case_script.py", "test_full_closed_form.py", "test_adaptive_threshold_script.py",
     "test_realistic_studies.py", "test_hostile_inputs.py", "test_monte_carlo_script.py",
     "test_robot_sensing.py",
