@@ -412,6 +412,14 @@ def first_reach(curve, target):
     return None
 
 
+def _ratio(numerator, denominator):
+    """``numerator / denominator``, or None when either is missing or the denominator is 0 (a
+    method that reached the target at its starting point: the ratio is undefined)."""
+    if numerator is None or denominator is None or denominator == 0:
+        return None
+    return numerator / denominator
+
+
 def summarise(paper_loss, runs, budget_s):
     target, best_median = target_of(paper_loss, runs)
     table, per_group = [], {}
@@ -463,20 +471,19 @@ def summarise(paper_loss, runs, budget_s):
             "best_es_by_env_steps": be and [be["method"], be["median_env_steps_to_target"]],
             "best_gradient_by_wall": bgw and [bgw["method"], bgw["median_wall_s_to_target"]],
             "best_es_by_wall": bew and [bew["method"], bew["median_wall_s_to_target"]],
-            "env_steps_ratio_es_over_gradient": (be["median_env_steps_to_target"]
-                                                 / bg["median_env_steps_to_target"])
-            if bg and be else None,
-            "wall_ratio_es_over_gradient": (bew["median_wall_s_to_target"]
-                                            / bgw["median_wall_s_to_target"]) if bgw and bew else None,
+            "env_steps_ratio_es_over_gradient": _ratio(be and be["median_env_steps_to_target"],
+                                                       bg and bg["median_env_steps_to_target"]),
+            "wall_ratio_es_over_gradient": _ratio(bew and bew["median_wall_s_to_target"],
+                                                  bgw and bgw["median_wall_s_to_target"]),
             "best_gradient_loss_at_budget": lg and [lg["method"], lg["median_heldout_exact_loss"]],
             "best_es_loss_at_budget": le and [le["method"], le["median_heldout_exact_loss"]],
             "gradient_no_worse_at_budget": (lg["median_heldout_exact_loss"]
                                             <= le["median_heldout_exact_loss"]) if lg and le else None,
         }
         c = checks[str(n)]
+        ratios = (c["env_steps_ratio_es_over_gradient"], c["wall_ratio_es_over_gradient"])
         c["moonshot"] = bool(n >= 50 and bg is not None and bgw is not None and (
-            be is None or (c["env_steps_ratio_es_over_gradient"] >= 10
-                           and c["wall_ratio_es_over_gradient"] >= 3))
+            be is None or (None not in ratios and ratios[0] >= 10 and ratios[1] >= 3))
                              and bool(c["gradient_no_worse_at_budget"]))
     return target, best_median, table, groups, checks
 

@@ -128,6 +128,22 @@ def _minimise(es, key, f, gens):
     return np.asarray(es.mean(state))
 
 
+def test_pycma_ipop_is_reproducible_from_every_seed_zero_included(key):
+    """pycma itself reads seed 0 as "from the clock"; ours is a fixed seed like any other."""
+    x0 = np.asarray(X, float)
+
+    def first_population(seed):
+        es = evo.pycma_ipop(x0, 0.2, seed=seed)
+        return np.asarray(es.ask(key, es.init(None))[0])
+
+    for seed in (0, 1):
+        np.testing.assert_array_equal(first_population(seed), first_population(seed))
+    assert not np.array_equal(first_population(0), first_population(1))
+    for bad in (-1, 1.5):
+        with pytest.raises(ValueError, match="seed"):
+            evo.pycma_ipop(x0, 0.2, seed=bad)
+
+
 def test_pycma_ipop_minimises_and_has_the_default_population(key):
     x0 = np.asarray(X, float)
     es = evo.pycma_ipop(x0, 0.2, seed=1)

@@ -98,3 +98,10 @@ def test_target_rule_and_checks():
     target2, best2, table2, _, checks2 = tb.summarise(paper, runs2, 1.0)
     assert target2 == pytest.approx(0.71) and sum(r["reached"] for r in table2) == 2
     assert not checks2["6"]["moonshot"]  # below 50 parameters
+    # a method at the target from its first point (0 env-steps): the ratios are undefined, not
+    # a division by zero
+    runs3 = [_run_rec("pathwise", 51, s, [0.3, 0.3, 0.3], env=(0, 10, 20)) for s in range(3)]
+    runs3 += [_run_rec("pycma_ipop", 51, s, [1.0, 0.3, 0.3], env=(0, 200, 400)) for s in range(3)]
+    c3 = tb.summarise(paper, runs3, 1.0)[4]["51"]
+    assert c3["best_gradient_by_env_steps"] == ["pathwise", 0]
+    assert c3["env_steps_ratio_es_over_gradient"] is None and not c3["moonshot"]

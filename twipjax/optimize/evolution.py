@@ -81,14 +81,19 @@ class _Ipop:
         self.es = self._new()
 
     def _new(self):
+        # pycma reads seed 0 (and None) as "seed from the clock": shift by one, so that every
+        # seed >= 0 of ours, 0 included, is a fixed pycma seed
         return self._cma.CMAEvolutionStrategy(
-            self.x0, self.sigma0, {"popsize": self.popsize, "seed": self.seed + 1000 * self.restarts,
-                                   "verbose": -9})
+            self.x0, self.sigma0, {"popsize": self.popsize,
+                                   "seed": 1 + self.seed + 1000 * self.restarts, "verbose": -9})
 
 
 def pycma_ipop(x0, sigma0: float, seed: int, max_restarts: int = 9) -> AskTell:
-    """pycma CMA-ES with IPOP restarts (module docstring); ``seed`` makes it reproducible."""
+    """pycma CMA-ES with IPOP restarts (module docstring); ``seed`` (an integer >= 0) makes it
+    reproducible: restart r of seed s runs pycma's seed 1 + s + 1000 r."""
     x0 = _check(x0, sigma0)
+    if int(seed) != seed or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
 
     def init(key=None):
         return _Ipop(x0, sigma0, int(seed), max_restarts)
