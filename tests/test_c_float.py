@@ -59,17 +59,38 @@ def test_external_loop_driven_by_the_jax_controller_is_simulate():
             k, ref = inputs
             torques, c, _ = controller_step(carry[1], lp.observe(carry), ref, ctrl)
             carry, kin, fallen = lp.advance((carry[0], c, *carry[2:]), torques, k)
-            return carry, (kin.pitch, kin.wheel_torque, fallen)
+            return carry, (kin, fallen)
 
         n = data.reference.v_ref.shape[0]
         return jax.lax.scan(body, lp.carry0, (jnp.arange(n), data.reference))[1]
 
-    pitch, torque, fallen = external()
+    kin, fallen = external()
     traj = jax.jit(lambda: sim.simulate("full", data.initial_state, data.reference, P,
                                         data.surface, ctrl, sens, key))()
-    np.testing.assert_array_equal(np.asarray(pitch), np.asarray(traj.pitch))
-    np.testing.assert_array_equal(np.asarray(torque), np.asarray(traj.torque))
+    for name in ("x", "y", "yaw", "v", "pitch", "yaw_rate", "wheel_rate"):
+        np.testing.assert_array_equal(np.asarray(getattr(kin, name)), np.asarray(getattr(traj, name)),
+                                      err_msg=name)
+    np.testing.assert_array_equal(np.asarray(kin.wheel_torque), np.asarray(traj.torque))
+    n = data.reference.v_ref.shape[0]
+    assert np.shape(traj.normal_force) == (n,) and np.all(np.asarray(traj.normal_force) > 0)  # on the floor
     np.testing.assert_array_equal(np.asarray(fallen), np.asarray(traj.fallen))
+    # wheel_rate0, for the outside controller's reset, is what the JAX controller starts from
+    lp = sim.external_loop("full", data.initial_state, P, data.surface, ctrl, sens, key)
+    assert np.shape(lp.wheel_rate0) == (2,)
+    np.testing.assert_array_equal(np.asarray(lp.wheel_rate0), np.asarray(lp.carry0[1].wheel_rate))
+
+
+def test_a_non_finite_plant_state_stops_the_loop():
+    """A plant state that is not finite stops the closed loop at once and for good: every period
+    reads fallen and diverged (``simulate`` and ``external_loop`` share the stop logic)."""
+    from twipjax.control.controller import Reference
+    from twipjax.dynamics import longitudinal as lon
+    from twipjax.dynamics.surface import make_surface
+
+    ref = Reference(jnp.zeros(5), jnp.zeros(5))
+    traj = jax.jit(lambda: sim.simulate("longitudinal", lon.rolling_state(P, pitch=jnp.nan), ref, P,
+                                        make_surface(), paper_controller("pid")))()
+    assert np.all(np.asarray(traj.diverged)) and np.all(np.asarray(traj.fallen))
 
 
 def _inputs(traj):
