@@ -436,6 +436,28 @@ def render_bench_latency(family: str) -> str:
     return "\n".join(lines)
 
 
+def render_mc_scaling(family: str) -> str:
+    """The Monte-Carlo's layouts over processes and host devices (``mc_scaling.py``)."""
+    path = BENCHMARKS / f"mc_scaling_{family}.json"
+    if not path.exists():
+        return "not measured"
+    doc = load(path)
+    cfg = doc["config"]
+    commit, date, mach, command = provenance_cells(doc)
+    load1 = (doc.get("provenance", {}).get("load_average_1_5_15") or [None])[0]
+    lines = [f"`benchmarks/{path.name}`: {mach}, {date}, commit {commit}, load {fixed(load1, 1)} at "
+             f"the start; command {command}. {grouped(cfg['samples'])} samples × "
+             f"{cfg['controllers']} controllers × {cfg['duration_s']:g} s = "
+             f"{cfg['env_steps'] / 1e6:.1f} M env-steps per run; medians of {cfg['repeats']} "
+             "interleaved runs after a warm-up.", "",
+             "| layout | wall time | env-steps/s | every run (s) |", "|---|---|---|---|"]
+    for r in doc["rows"]:
+        each = ", ".join(f"{x['wall_s']:.1f}" for x in r["runs"])
+        lines.append(f"| {r['layout']} | {r['median_wall_s']:.1f} s | "
+                     f"{sci(r['median_env_steps_per_s'])} | {each} |")
+    return "\n".join(lines)
+
+
 TUNING_FILES = {"cpu": "tuning_cpu.json", "gpu": "tuning_gpu.json"}
 """The committed ``tuning_benchmark.py`` outputs, per device family."""
 
@@ -489,6 +511,7 @@ RENDERERS = {
     "bench_other": render_bench_other,
     "bench_latency": render_bench_latency,
     "tuning": render_tuning,
+    "mc_scaling": render_mc_scaling,
 }
 """Renderer of each block kind; a block ``kind:argument`` calls ``RENDERERS[kind](argument)``."""
 

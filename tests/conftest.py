@@ -83,13 +83,15 @@ def paper_grid_run():
 # test_tune.py's quick run compiles before test_kill_resume.py's tune test reuses it.
 # test_multiprocess.py (measured alone with -n 0 on the 2-core CPU while shared with other jobs
 # at load 6-7: 152 s of wall time, 112 s of CPU in its processes) comes before
-# test_kill_resume.py. Only the order changes, never what runs.
+# test_kill_resume.py. test_c_float.py (about 50 s alone, its closed loops through the C
+# runtime) comes beside test_hostile_inputs.py, test_docs.py (about 35 s) after
+# test_robot_sensing.py. Only the order changes, never what runs.
 LONGEST_FILES_FIRST = (
     "test_mjx.py", "test_monte_carlo.py", "test_switching.py", "test_tune.py", "test_tune_full.py",
     "test_multiprocess.py", "test_kill_resume.py", "test_tuning_benchmark.py", "test_benchmark.py",
     "test_worst_case_script.py", "test_full_closed_form.py", "test_adaptive_threshold_script.py",
-    "test_realistic_studies.py", "test_hostile_inputs.py", "test_monte_carlo_script.py",
-    "test_robot_sensing.py",
+    "test_realistic_studies.py", "test_c_float.py", "test_hostile_inputs.py",
+    "test_monte_carlo_script.py", "test_robot_sensing.py", "test_docs.py",
 )
 
 

@@ -152,7 +152,8 @@ def test_renderers_format_as_documented():
 
 def test_a_missing_benchmark_is_shown_as_not_measured(tmp_path, monkeypatch):
     monkeypatch.setattr(render_docs, "BENCHMARKS", tmp_path)
-    for kind in ("bench_runs", "bench_closed_loop", "bench_gradient", "bench_other", "tuning"):
+    for kind in ("bench_runs", "bench_closed_loop", "bench_gradient", "bench_other", "bench_latency",
+                 "tuning", "mc_scaling"):
         assert "not measured" in render_docs.render_block(f"{kind}:gpu"), kind
 
 
