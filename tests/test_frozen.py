@@ -307,6 +307,33 @@ def test_scheduled_runtime_and_c_match_jax_on_a_closed_loop(scheduled_run, tmp_p
     print(f"JAX vs Python, scheduled: {worst:.2e} N·m")
 
 
+
+def test_c_port_with_the_adaptive_threshold_and_the_float_scheduled_build(scheduled_run, tmp_path):
+    """The scheduled proposed controller with the adaptive threshold (k_mu, k_a > 0): the C port
+    gives the Python runtime's torques bit for bit; the float build of the scheduled header
+    compiles clean (-Wconversion -Werror: every table entry is a TWIP_REAL literal) and stays
+    within the float tolerance of the double one; the header's comment carries the provenance."""
+    from twipjax.control.c_export import c_header
+
+    ctrls, inputs, _, rates, _ = scheduled_run
+    base = ctrls[2]
+    ctrl = base._replace(switching=base.switching._replace(friction_gain=0.5, demand_gain=0.05))
+    config = config_from_params(ctrl, provenance={"source": "adaptive-threshold test",
+                                                  "git_commit": "0123abc", "seed": 7})
+    header = c_header(config)
+    assert "source: adaptive-threshold test" in header and "git commit: 0123abc" in header
+    assert "seed: 7" in header
+    n = 1500
+    py = FrozenController(config)
+    py.reset(*rates)
+    got = np.array([py.step(*row) for row in inputs[2, :n]])
+    c_torques, faults = c_harness.run_c(config, inputs[2, :n], rates, tmp_path / "double")
+    assert not faults.any()
+    np.testing.assert_array_equal(c_torques, got)
+    f_torques, f_faults = c_harness.run_c(config, inputs[2, :n], rates, tmp_path / "float", real="float")
+    assert not f_faults.any()
+    np.testing.assert_allclose(f_torques, c_torques, rtol=0, atol=2e-3)
+
 def test_scheduled_file_round_trip(tmp_path):
     from twipjax.control.controller import params_from_frozen
 
