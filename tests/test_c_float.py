@@ -200,3 +200,21 @@ def test_encoder_angles_stay_exact_far_from_zero_in_the_float_build(tmp_path):
     a = np.float32(1e5)
     step = float(np.float32(a + np.float32(speed * 1e-3)) - a)
     assert math.isclose(step, 2.0**-7, rel_tol=1e-9)  # 0.0078 rad for a true 0.0100
+
+
+def test_the_contact_smoothing_reaches_the_plant():
+    """``simulate``'s ``smoothing`` is the plant's contact model: rolling onto an ice patch, a
+    smoothed stick/slip gate and patch edge give another trajectory than the exact contact."""
+    from twipjax.control.controller import Reference
+    from twipjax.dynamics import longitudinal as lon
+    from twipjax.dynamics.friction import EXACT_CONTACT, ContactSmoothing
+    from twipjax.dynamics.surface import Patch, make_surface
+
+    steps = 300
+    ref = Reference(jnp.where(jnp.arange(steps) < 100, 1.0, 2.0), jnp.zeros(steps))
+    ice = make_surface([Patch(0.3, 6.3, 0.16, 0.08)])
+    run = jax.jit(lambda s: sim.simulate("longitudinal", lon.rolling_state(P, v=1.0), ref, P, ice,
+                                         paper_controller("pid"), smoothing=s))
+    exact = np.asarray(run(EXACT_CONTACT).pitch)
+    smooth = np.asarray(run(ContactSmoothing(friction=0.1, terrain=0.05)).pitch)
+    assert np.all(np.isfinite(smooth)) and np.max(np.abs(smooth - exact)) > 1e-6
