@@ -322,7 +322,7 @@ def test_c_port_with_the_adaptive_threshold_and_the_float_scheduled_build(schedu
                                                   "git_commit": "0123abc", "seed": 7})
     header = c_header(config)
     assert "source: adaptive-threshold test" in header and "git commit: 0123abc" in header
-    assert "seed: 7" in header
+    assert "seed: 7" in header and "gain schedule 3x4 over (V, mu)" in header
     n = 1500
     py = FrozenController(config)
     py.reset(*rates)
