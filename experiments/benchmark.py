@@ -474,9 +474,10 @@ def bench_latency_distribution(c_calls=10_000_000, python_calls=100_000, duratio
     ctrl.reset(*rates)
     times = np.empty(python_calls, np.int64)
     clock = time.perf_counter_ns
+    py_rows = rows.tolist()  # Python floats, as a robot's loop reads them (not numpy scalars)
     j = 0
     for k in range(python_calls):
-        row = rows[j]
+        row = py_rows[j]
         t0 = clock()
         ctrl.step(*row)
         times[k] = clock() - t0
