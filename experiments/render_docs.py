@@ -146,11 +146,15 @@ def render_provenance(study: str) -> str:
     return "\n".join(lines)
 
 
+def interval_text(rate: float, interval, decimals: int, bold: bool = False) -> str:
+    """A survival rate with its Wilson 95 % interval at ``decimals``: "0.781 [0.61, 0.89]"."""
+    text = f"{rate:.3f}"
+    return f"{'**' + text + '**' if bold else text} [{interval[0]:.{decimals}f}, {interval[1]:.{decimals}f}]"
+
+
 def survival_cell(cell: dict, bold: bool = False) -> str:
-    """A survival rate with its Wilson 95 % interval, "0.781 [0.61, 0.89]"."""
-    lo, hi = cell["survival_ci95"]
-    rate = f"{cell['survival']:.3f}"
-    return f"{'**' + rate + '**' if bold else rate} [{lo:.2f}, {hi:.2f}]"
+    """A realistic-matrix cell (32 trials): "0.781 [0.61, 0.89]"."""
+    return interval_text(cell["survival"], cell["survival_ci95"], 2, bold)
 
 
 def render_realistic_matrix(_: str = "") -> str:
@@ -205,10 +209,8 @@ def render_paper_outcomes(_: str = "") -> str:
 
 
 def wilson_cell(summary: dict, bold: bool = False) -> str:
-    """A Monte-Carlo controller summary as "0.915 [0.901, 0.926]" (Wilson 95 %)."""
-    lo, hi = summary["survival_wilson95"]
-    rate = f"{summary['survival_rate']:.3f}"
-    return f"{'**' + rate + '**' if bold else rate} [{lo:.3f}, {hi:.3f}]"
+    """A Monte-Carlo controller summary (thousands of samples): "0.915 [0.901, 0.926]"."""
+    return interval_text(summary["survival_rate"], summary["survival_wilson95"], 3, bold)
 
 
 def render_paper_ice(_: str = "") -> str:
