@@ -54,7 +54,7 @@ def test_freeze_then_export_gives_a_header_that_matches_the_runtime(tmp_path):
     assert ctrl.config.robot["m_body"] == 20.0
     export_c.main([str(tmp_path / "frozen_controller.json"), "--out", str(tmp_path / "c")])
     header = (tmp_path / "c" / "twip_controller.h").read_text()
-    assert "static const double TWIP_R = 0.15;" in header and "mode 'mtte'" in header
+    assert "static const TWIP_REAL TWIP_R = TWIP_C(0.15);" in header and "mode 'mtte'" in header
     # The exported header, compiled, reproduces the runtime of the frozen file.
     rng = np.random.default_rng(0)
     inputs = np.zeros((200, 11))
