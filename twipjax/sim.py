@@ -26,15 +26,11 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from twipjax.control.controller import (
-    ControllerInfo,
-    ControllerParams,
-    Reference,
-    controller_step,
-    init_state,
-)
-from twipjax.control.defaults import FALL_ANGLE_DEG
+from twipjax.control.controller import ControllerParams, as_controller
+from twipjax.control.interface import Controller, Reference
+from twipjax.control.interface import initial_state as controller_initial_state
 from twipjax.dynamics import full, longitudinal
+from twipjax.dynamics.constants import FALL_ANGLE_DEG
 from twipjax.dynamics.friction import EXACT_CONTACT, ContactSmoothing
 from twipjax.dynamics.params import RobotParams
 from twipjax.dynamics.sensors import (
@@ -99,9 +95,10 @@ class Trajectory(NamedTuple):
     v_ref: Any  # (n,) m/s
     yaw_rate_ref: Any  # (n,) rad/s
     fallen: Any  # (n,) bool, stopped: fallen past the fall angle or diverged (from then on)
-    info: ControllerInfo  # controller signals, each (n, ...)
+    info: Any  # the controller's info pytree (ControllerInfo for the paper's law), each (n, ...)
     measurement: Measurement  # what the controller was given, each (n, ...)
     diverged: Any = None  # (n,) bool, the state became non-finite in this period (and was held)
+    command: Any = None  # (n, 2) N·m, the controller's wheel-torque commands (before any clip)
 
 
 def wheel_slip(kin, robot: RobotParams):
@@ -189,7 +186,7 @@ def summarize(traj: Trajectory) -> Summary:
 
 
 def _closed_loop(plant_name, initial_state, robot, surface, controller, sensors, key, smoothing,
-                 substeps, fall_angle):
+                 substeps, fall_angle, temperature=None):
     """``(carry0, step, observe, advance, wheel_rate0)`` of the closed loop.
 
     ``step(carry, (k, ref)) -> (carry, (Trajectory row, diverged))`` is one period with the JAX
@@ -198,7 +195,9 @@ def _closed_loop(plant_name, initial_state, robot, surface, controller, sensors,
     :func:`external_loop` exposes for a controller outside JAX. ``wheel_rate0``: the wheels'
     initial rates (rad/s)."""
     plant = get_plant(plant_name)
-    dt = controller.dt
+    law, temperature = as_controller(controller, temperature)
+    params = law.params
+    dt = law.control_period(params)
     sub_dt = dt / substeps
     if key is None:
         key = jax.random.PRNGKey(0)
@@ -207,7 +206,7 @@ def _closed_loop(plant_name, initial_state, robot, surface, controller, sensors,
     zeros2 = jnp.zeros(2)
     kin0 = plant.kinematics(initial_state, initial_state, zeros2, jnp.ones(()), robot, dt)
     meas0 = ideal_measurement(kin0, robot)
-    ctrl0 = init_state(meas0, controller, kin0.wheel_rate)
+    ctrl0 = controller_initial_state(law, meas0, params, kin0.wheel_rate)
     # Perfect sensors need neither a delay line nor sensor memory (a static choice).
     sensors0 = None if noiseless else init_sensor_state(kin0, sensors)
     history0 = meas0 if noiseless else init_history(meas0)
@@ -248,7 +247,7 @@ def _closed_loop(plant_name, initial_state, robot, surface, controller, sensors,
     def step(carry, inputs):
         k, ref = inputs
         delivered = observe(carry)
-        torques, ctrl, info = controller_step(carry[1], delivered, ref, controller)
+        ctrl, torques, info = law.step(carry[1], delivered, ref, params, temperature)
         carry = (carry[0], ctrl, *carry[2:])
         carry, (kin, normal, mu_k, finite) = advance(carry, torques, k)
         stopped = carry[4]
@@ -257,7 +256,7 @@ def _closed_loop(plant_name, initial_state, robot, surface, controller, sensors,
             yaw_rate=kin.yaw_rate, wheel_rate=kin.wheel_rate, slip=wheel_slip(kin, robot),
             torque=kin.wheel_torque, normal_force=normal, mu_k=mu_k, v_ref=ref.v_ref,
             yaw_rate_ref=ref.yaw_rate_ref, fallen=stopped, info=info, measurement=delivered,
-            diverged=~finite,
+            diverged=~finite, command=torques,
         )
         return carry, (row, ~finite)
 
@@ -271,17 +270,22 @@ def simulate(
     reference: Reference,
     robot: RobotParams,
     surface: Surface,
-    controller: ControllerParams,
+    controller: Controller | ControllerParams,
     sensors: SensorConfig = IDEAL_SENSORS,
     key=None,
     smoothing: ContactSmoothing = EXACT_CONTACT,
     *,
     substeps: int = 1,
     fall_angle: float = FALL_ANGLE,
+    temperature=None,
 ) -> Trajectory:
-    """Run the closed loop over the reference profile (``reference.v_ref``: (n,) per period)."""
+    """Run the closed loop over the reference profile (``reference.v_ref``: (n,) per period).
+
+    ``controller``: any :class:`~twipjax.control.interface.Controller`, run at ``temperature``
+    (default 0, exact), or a bare :class:`~twipjax.control.controller.ControllerParams`, the
+    paper's law at its own temperature (:func:`~twipjax.control.controller.as_controller`)."""
     carry0, step, *_ = _closed_loop(plant_name, initial_state, robot, surface, controller, sensors,
-                                    key, smoothing, substeps, fall_angle)
+                                    key, smoothing, substeps, fall_angle, temperature)
     n = jnp.shape(reference.v_ref)[0]
 
     def body(carry, inputs):
@@ -311,7 +315,7 @@ def external_loop(
     initial_state,
     robot: RobotParams,
     surface: Surface,
-    controller: ControllerParams,
+    controller: Controller | ControllerParams,
     sensors: SensorConfig = IDEAL_SENSORS,
     key=None,
     smoothing: ContactSmoothing = EXACT_CONTACT,
@@ -321,8 +325,9 @@ def external_loop(
 ) -> ExternalLoop:
     """The plant and sensors of :func:`simulate` for a controller that is not a JAX function.
 
-    ``controller`` sets only the control period ``dt`` and the JAX controller state carried (and
-    unused) in ``carry``. Driving ``advance`` with the JAX controller's torques gives
+    ``controller`` (a :class:`~twipjax.control.interface.Controller` or ``ControllerParams``) sets
+    only the control period ``dt`` and the JAX controller state carried (and unused) in
+    ``carry``. Driving ``advance`` with the JAX controller's torques gives
     :func:`simulate`'s trajectory (tested)."""
     carry0, _, observe, advance, rate0 = _closed_loop(plant_name, initial_state, robot, surface,
                                                       controller, sensors, key, smoothing,
@@ -342,7 +347,7 @@ def simulate_reduce(
     steps: int,
     robot: RobotParams,
     surface: Surface,
-    controller: ControllerParams,
+    controller: Controller | ControllerParams,
     reduce: Callable,
     acc0,
     sensors: SensorConfig = IDEAL_SENSORS,
@@ -353,6 +358,7 @@ def simulate_reduce(
     fall_angle: float = FALL_ANGLE,
     unroll: int = 1,
     remat: bool = False,
+    temperature=None,
 ):
     """The closed loop for ``steps`` periods, folded into an accumulator (no trajectory kept).
 
@@ -363,11 +369,12 @@ def simulate_reduce(
     periods on a GPU. ``remat`` (static) wraps each period in ``jax.checkpoint``: reverse mode
     then stores only the carry per period (and, on the full plant with smooth contacts, the
     contact solve's :data:`~twipjax.dynamics.full.REMAT_SAVED`, 20 floats) and recomputes the
-    rest, trading flops for memory traffic.
+    rest, trading flops for memory traffic. ``controller`` and ``temperature``: as in
+    :func:`simulate`.
     """
     carry0, step, *_ = _closed_loop(plant_name, initial_state, robot, surface, controller, sensors,
-                                    key, smoothing, substeps, fall_angle)
-    dt = controller.dt
+                                    key, smoothing, substeps, fall_angle, temperature)
+    dt = as_controller(controller)[0].control_period()
 
     def body(state, k):
         carry, acc = state
@@ -389,7 +396,7 @@ def simulate_summary(
     steps: int,
     robot: RobotParams,
     surface: Surface,
-    controller: ControllerParams,
+    controller: Controller | ControllerParams,
     sensors: SensorConfig = IDEAL_SENSORS,
     key=None,
     smoothing: ContactSmoothing = EXACT_CONTACT,
@@ -397,6 +404,7 @@ def simulate_summary(
     substeps: int = 1,
     fall_angle: float = FALL_ANGLE,
     unroll: int = 1,
+    temperature=None,
 ) -> Summary:
     """The closed loop reduced to a :class:`Summary` (see :func:`simulate_reduce`)."""
 
@@ -405,5 +413,5 @@ def simulate_summary(
 
     acc = simulate_reduce(plant_name, initial_state, reference, steps, robot, surface, controller,
                           reduce, summary_init(), sensors, key, smoothing, substeps=substeps,
-                          fall_angle=fall_angle, unroll=unroll)
-    return summary_result(acc, steps * controller.dt)
+                          fall_angle=fall_angle, unroll=unroll, temperature=temperature)
+    return summary_result(acc, steps * as_controller(controller)[0].control_period())

@@ -112,6 +112,7 @@ from twipjax.control.defaults import (  # noqa: F401  (re-exported)
     PLAIN_SWITCHING,
     WHEEL_RATE_SOURCES,
 )
+from twipjax.control.interface import Controller, Reference  # noqa: F401  (re-exported)
 from twipjax.control.schedule import GainSchedule, schedule_values, validate_schedule
 from twipjax.dynamics.params import RobotParams, paper_robot, validate_robot
 from twipjax.dynamics.sensors import Measurement
@@ -162,13 +163,6 @@ class ControllerParams(NamedTuple):
     # GainSchedule or None: when set, the four gains and η* are read from its tables at this
     # period's (V, μ̂) (twipjax.control.schedule) and ``gains``/``eta_threshold`` are unused
     schedule: Any = None
-
-
-class Reference(NamedTuple):
-    """Set-points of one control period."""
-
-    v_ref: Any  # () m/s
-    yaw_rate_ref: Any  # () rad/s
 
 
 class ControllerState(NamedTuple):
@@ -551,3 +545,70 @@ def controller_step(state: ControllerState, measurement: Measurement, reference:
         threshold=threshold, indicator=indicator, friction_estimate=friction_estimate,
     )
     return torques, new_state, info
+
+
+def paper_init(measurement: Measurement, params: ControllerParams, wheel_rate=(0.0, 0.0)):
+    """The :class:`~twipjax.control.interface.Controller` ``init`` of the paper's law
+    (:func:`init_state`)."""
+    return init_state(measurement, params, wheel_rate)
+
+
+def paper_step(state: ControllerState, measurement: Measurement, reference: Reference,
+               params: ControllerParams, temperature):
+    """The :class:`~twipjax.control.interface.Controller` ``step`` of the paper's law:
+    :func:`controller_step` at limiter temperature ``temperature`` (it replaces
+    ``params.temperature``), returning ``(state, torques, info)``."""
+    torques, state, info = controller_step(state, measurement, reference,
+                                           params._replace(temperature=temperature))
+    return state, torques, info
+
+
+def paper_period(params: ControllerParams):
+    """The paper law's control period, ``params.dt`` (s)."""
+    return params.dt
+
+
+def paper_law(params: ControllerParams | None = None, name: str | None = None, *,
+              validate: bool = True) -> Controller:
+    """The paper's law (any mode and variant) as a :class:`~twipjax.control.interface.Controller`
+    with ``params`` (default: the proposed controller, :func:`paper_controller`).
+
+    Concrete ``params`` are validated (:func:`validate_controller`) and may be stacked along a
+    leading axis (several modes or variants of the law, one ``vmap``); their control periods must
+    agree. ``params`` traced inside a transformation are taken as they are, with their own
+    ``dt``."""
+    params = paper_controller("proposed") if params is None else params
+    if not isinstance(params, ControllerParams):
+        raise ValueError(f"paper_law: expected ControllerParams, got {type(params).__name__}")
+    if isinstance(params.dt, jax.core.Tracer):
+        dt = params.dt
+    else:
+        dts = np.unique(np.asarray(params.dt, dtype=float).reshape(-1))
+        if dts.size != 1:
+            raise ValueError(f"paper_law: the stacked parameter sets have different control "
+                             f"periods {dts.tolist()}")
+        dt = float(dts[0])
+        traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(params))
+        if validate and not traced and np.ndim(params.dt) == 0:
+            params = validate_controller(params)
+    if name is None:
+        mode = np.asarray(params.mode) if not isinstance(params.mode, jax.core.Tracer) else None
+        names = {v: k for k, v in MODES.items()}
+        name = names.get(int(mode), "paper") if mode is not None and mode.ndim == 0 else "paper"
+    return Controller(init=paper_init, step=paper_step, params=params, dt=dt, name=name,
+                      validate=validate_controller, period=paper_period)
+
+
+def as_controller(controller, temperature=None):
+    """``(Controller, temperature)`` for a study's ``controller`` argument.
+
+    A :class:`~twipjax.control.interface.Controller` is returned as it is, at ``temperature``
+    (default 0, the exact law). A bare :class:`ControllerParams` is shorthand for the paper's law
+    with those parameters at their own ``params.temperature`` (unless ``temperature`` is given),
+    exactly as :func:`controller_step` runs them (and not validated again)."""
+    if isinstance(controller, Controller):
+        return controller, 0.0 if temperature is None else temperature
+    if isinstance(controller, ControllerParams):
+        law = paper_law(controller, validate=False)
+        return law, law.params.temperature if temperature is None else temperature
+    raise ValueError(f"expected a Controller or ControllerParams, got {type(controller).__name__}")

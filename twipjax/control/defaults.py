@@ -1,5 +1,7 @@
 """The paper's controller constants, importable without JAX (the robot-side runtime uses them)."""
 
+from twipjax.dynamics.constants import CONTROL_PERIOD, FALL_ANGLE_DEG  # noqa: F401  (re-exported)
+
 MODES = {"pid": 0, "mtte": 1, "proposed": 2}
 """Controller modes: Case 1 (PID), Case 2 (conventional MTTE), Case 3 (proposed)."""
 
@@ -11,7 +13,6 @@ PAPER_YAW_GAINS = (2.0, 10.0)
 
 PAPER_ETA_THRESHOLD = 0.1
 PAPER_ALPHA = 1.0
-CONTROL_PERIOD = 1e-3
 
 MTT_SLEW_RATE = 200.0
 """N·m/s: headroom of the MTT limit on a gripping surface (see ``controller`` docstring)."""
@@ -21,9 +22,6 @@ PLAIN_SWITCHING = {"release_ratio": 1.0, "indicator_time_constant": 0.0, "blend_
 """The paper's plain on-off switch: the defaults of ``controller.SwitchingParams`` and of a
 frozen file's ``switching`` section (no hysteresis, no indicator filter, no blend, a constant η*;
 μ̂ low-passed with 50 ms)."""
-
-FALL_ANGLE_DEG = 50.0
-"""The paper's cut-off: the robot has fallen (and the battery is cut) beyond this pitch."""
 
 WHEEL_RATE_SOURCES = {"gyro": 0, "pitch_difference": 1}
 """How the controller reconstructs the absolute wheel rate ω from the relative encoders:

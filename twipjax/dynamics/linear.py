@@ -26,6 +26,12 @@ gains negative): ``u_pitch = K_Pθ (0 − θ) + K_Dθ (0 − θ̇)``, ``u_vel = 
 Since c1..c4 > 0 and c5 < 0, every coefficient is positive only if all four gains are negative,
 which is the paper's Routh–Hurwitz claim (a necessary condition; Routh's array gives the rest).
 
+LQR with integral action (:func:`lqi_design`, host-side, scipy's continuous algebraic Riccati
+solver): the state ``z = [θ, e, θ̇, ξ]`` with ``e = V − V_ref`` and ``ξ = ∫ e dt`` (V_ref constant),
+``ż = A_z z + B_z τ``, and ``τ = −K z`` minimises ``∫ zᵀQz + R τ² dt``; ``zᵀPz`` is the optimal
+cost-to-go. With ``K = [k_θ, k_e, k_θ̇, k_ξ]`` this is the baseline law of eq. (3) with
+``K_Pθ = −k_θ``, ``K_Dθ = −k_θ̇``, ``K_Pv = −k_e``, ``K_Iv = −k_ξ``.
+
 Gains are an array ``[K_Pθ, K_Dθ, K_Pv, K_Iv]`` (N·m/rad, N·m·s/rad, N·s, N); coefficient arrays
 are highest power first (the numpy / scipy / python-control convention).
 """
@@ -191,3 +197,40 @@ def step_response(params: RobotParams, gains=PAPER_GAINS, duration=5.0, dt=1e-3)
     xs = jnp.concatenate([jnp.zeros((1, 5)), xs])
     t = jnp.arange(n + 1) * dt
     return t, xs[:, 2], xs[:, 1]
+
+
+class LQIDesign(NamedTuple):
+    """An LQR design with integral action about upright (module docstring)."""
+
+    gains: Any  # (4,) K for z = [θ, V − V_ref, θ̇, ∫(V − V_ref)]: τ = −K z
+    cost_to_go: Any  # (4, 4) P, the Riccati solution
+    a: Any  # (4, 4) A_z
+    b: Any  # (4,) B_z
+
+
+def lqi_state_space(params: RobotParams):
+    """``(A_z, B_z)`` of the state ``z = [θ, V − V_ref, θ̇, ∫(V − V_ref)]`` and input τ."""
+    a, b = state_space(params)
+    a_z = (jnp.zeros((4, 4)).at[0, 2].set(1.0).at[1, 0].set(a[2, 1]).at[2, 0].set(a[3, 1])
+           .at[3, 1].set(1.0))
+    return a_z, jnp.array([0.0, b[2], b[3], 0.0])
+
+
+def lqi_design(params: RobotParams, q=(100.0, 10.0, 1.0, 1.0), r: float = 0.01) -> LQIDesign:
+    """The LQR gains and cost-to-go of :func:`lqi_state_space` for ``Q = diag(q)`` and ``R = r``
+    (host-side: concrete parameters, numpy out; raises ``ValueError`` for a non-positive weight).
+
+    ``q`` weighs ``[θ² (1/rad²), e² (s²/m²), θ̇² (s²/rad²), ξ² (1/m²)]`` and ``r`` τ² (1/(N·m)²)."""
+    import numpy as np
+    import scipy.linalg
+
+    q = np.asarray(q, dtype=float)
+    if q.shape != (4,) or not np.all(np.isfinite(q)) or np.any(q <= 0):
+        raise ValueError(f"lqi_design: q must be 4 positive weights, got {q.tolist()}")
+    if not (np.isfinite(r) and r > 0):
+        raise ValueError(f"lqi_design: r must be > 0, got {r}")
+    a_z, b_z = (np.asarray(x, dtype=float) for x in lqi_state_space(params))
+    bm = b_z.reshape(4, 1)
+    p = scipy.linalg.solve_continuous_are(a_z, bm, np.diag(q), np.array([[r]]))
+    k = (bm.T @ p / r).reshape(4)
+    return LQIDesign(gains=k, cost_to_go=p, a=a_z, b=b_z)

@@ -25,7 +25,7 @@ import math
 
 import numpy as np
 
-from twipjax.control.defaults import CONTROL_PERIOD, FALL_ANGLE_DEG
+from twipjax.dynamics.constants import CONTROL_PERIOD, FALL_ANGLE_DEG
 from twipjax.dynamics.mjcf import mj_model
 from twipjax.dynamics.params import RobotParams
 from twipjax.dynamics.surface import Surface

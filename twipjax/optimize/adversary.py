@@ -30,6 +30,7 @@ import jax.numpy as jnp
 
 from twipjax import sim
 from twipjax.control.controller import ControllerParams
+from twipjax.control.interface import Controller
 from twipjax.dynamics import full, longitudinal
 from twipjax.dynamics.friction import ContactSmoothing
 from twipjax.dynamics.params import RobotParams
@@ -130,15 +131,16 @@ def _setup(scenario, robot, plant):
     return init, reference, lane
 
 
-def fall_objective(z, box: SurfaceBox, scenario: str, controller: ControllerParams,
+def fall_objective(z, box: SurfaceBox, scenario: str, controller: Controller | ControllerParams,
                    robot: RobotParams, steps: int, temperature=0.01, friction_temperature=0.01,
                    terrain_temperature=0.05, plant: str = "longitudinal"):
-    """Smooth fall objective of the surface ``to_params(z, box)`` (module docstring); ascend it."""
+    """Smooth fall objective of the surface ``to_params(z, box)`` (module docstring); ascend it.
+
+    ``controller``: any :class:`~twipjax.control.interface.Controller` (or the paper's
+    ``ControllerParams``), run at limiter temperature ``temperature``."""
     init, reference, lane = _setup(scenario, robot, plant)
     surface = surface_of(to_params(z, box), box, lane)
     width = math.radians(SOFTMAX_WIDTH_DEG)
-    ctrl = controller._replace(temperature=temperature)
-
     def reduce(acc, row, k, was_stopped, bad):  # running log-sum-exp, stable
         peak, total = acc
         x = jnp.where(row.t > IGNORE_START_S, jnp.abs(row.pitch) / width, 0.0)
@@ -146,18 +148,20 @@ def fall_objective(z, box: SurfaceBox, scenario: str, controller: ControllerPara
         return new_peak, total * jnp.exp(peak - new_peak) + jnp.exp(x - new_peak)
 
     peak, total = sim.simulate_reduce(
-        plant, init, reference, steps, robot, surface, ctrl, reduce,
+        plant, init, reference, steps, robot, surface, controller, reduce,
         (jnp.zeros(()), jnp.zeros(())),
-        smoothing=ContactSmoothing(friction=friction_temperature, terrain=terrain_temperature))
+        smoothing=ContactSmoothing(friction=friction_temperature, terrain=terrain_temperature),
+        temperature=temperature)
     return width * (peak + jnp.log(total / steps))
 
 
-def exact_summary(p: SurfaceParams, box: SurfaceBox, scenario: str, controller: ControllerParams,
+def exact_summary(p: SurfaceParams, box: SurfaceBox, scenario: str,
+                  controller: Controller | ControllerParams,
                   robot: RobotParams, steps: int, plant: str = "longitudinal") -> sim.Summary:
     """The exact closed loop (all temperatures 0) on the surface ``p``."""
     init, reference, lane = _setup(scenario, robot, plant)
     return sim.simulate_summary(plant, init, reference, steps, robot, surface_of(p, box, lane),
-                                controller._replace(temperature=0.0))
+                                controller, temperature=0.0)
 
 
 def sample_box(key, box: SurfaceBox) -> SurfaceParams:

@@ -62,7 +62,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from twipjax import sim
-from twipjax.control.controller import ControllerParams, Reference
+from twipjax.control.controller import Reference
 from twipjax.dynamics import full, longitudinal
 from twipjax.dynamics.params import RobotParams
 from twipjax.dynamics.sensors import MAX_DELAY, SensorConfig, realistic_sensors
@@ -335,7 +335,9 @@ def run_sample(index, seed: int, dist: Distributions, nominal: RobotParams, cont
                evaluate=None, sensors: SensorConfig | None = None):
     """Sample ``index`` under every controller: ``(SampleParams, outcome with a (C,) axis)``.
 
-    ``controllers`` is a ``ControllerParams`` pytree stacked along a leading controller axis.
+    ``controllers`` is a :class:`~twipjax.control.interface.Controller` whose ``params`` are
+    stacked along a leading controller axis (:func:`~twipjax.control.interface.stack_params`), or
+    the paper's ``ControllerParams`` stacked so (shorthand for the paper's law).
     ``evaluate`` (default :func:`twipjax.sim.simulate_summary`) reduces one run; it is called as
     ``evaluate(plant, init, reference, steps, robot, surface, controller, sensors, key)``.
     ``sensors`` (a :class:`SensorConfig`, possibly traced) replaces the sampled sensors: the
@@ -363,7 +365,7 @@ def run_sample(index, seed: int, dist: Distributions, nominal: RobotParams, cont
 
     steps = int(round(duration / float(np.asarray(controllers.dt).reshape(-1)[0])))
 
-    def one(ctrl: ControllerParams):
+    def one(ctrl):
         return evaluate(plant, init, reference, steps, robot, surface, ctrl, sensors, k_noise)
 
     return p, jax.vmap(one)(controllers)

@@ -41,7 +41,7 @@ from typing import Any, NamedTuple
 import jax.numpy as jnp
 
 from twipjax import sim
-from twipjax.control.controller import SwitchingParams
+from twipjax.control.controller import SwitchingParams, as_controller
 
 
 class Variant(NamedTuple):
@@ -119,7 +119,7 @@ def simulate_switching_metrics(plant_name, initial_state, reference, steps, robo
                                controller, sensors=None, key=None, *, slip_onset=SLIP_ONSET,
                                band=BAND_HZ) -> SwitchingMetrics:
     """The closed loop reduced to :class:`SwitchingMetrics` (module docstring)."""
-    dt = controller.dt
+    dt = as_controller(controller)[0].control_period()
     a_hp = 1.0 / (1.0 + 2.0 * math.pi * band[0] * dt)  # τ / (τ + dt), τ = 1 / (2π f)
     b_lp = dt / (1.0 / (2.0 * math.pi * band[1]) + dt)
     zero, no = jnp.zeros(()), jnp.zeros((), bool)

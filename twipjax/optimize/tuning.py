@@ -48,6 +48,7 @@ from jax.flatten_util import ravel_pytree
 
 from twipjax import sim
 from twipjax.control.controller import ControllerParams, Reference
+from twipjax.control.interface import Controller
 from twipjax.dynamics import full, longitudinal
 from twipjax.dynamics.friction import ContactSmoothing
 from twipjax.dynamics.params import RobotParams
@@ -193,13 +194,25 @@ def from_controller(params: ControllerParams, alpha_cap: float = 0.99) -> Uncons
     )
 
 
-def example_loss(index, u: Unconstrained, base: ControllerParams, seed, dist: mc.Distributions,
+def total_torque(row) -> Any:
+    """() N·m, the total longitudinal torque command of a :class:`~twipjax.sim.Trajectory` row:
+    the controller's ``info.tau`` when it reports one (the paper's law: before the motor clip),
+    else the sum of its two wheel-torque commands."""
+    tau = getattr(row.info, "tau", None)
+    return jnp.sum(row.command) if tau is None else tau
+
+
+def example_loss(index, u, base: ControllerParams | Controller, seed, dist: mc.Distributions,
                  nominal: RobotParams, steps: int, horizon, temperature, friction_temperature,
                  weights: LossWeights = LossWeights(), scenario: str = "random",
                  fields: tuple = PAPER_FIELDS, remat: bool = False, plant: str = "longitudinal",
                  yaw_rate_ref: tuple = (0.0, 0.0)):
     """Loss of one sampled example (see the module docstring); ``index`` picks the sample.
 
+    ``base``: the paper's ``ControllerParams`` (``u`` an :class:`Unconstrained`, the ``fields``
+    named are tuned) or any :class:`~twipjax.control.interface.Controller` (``u`` its
+    unconstrained parameters: ``params = base.constrain(u, base.params)``; ``fields`` unused),
+    run at limiter temperature ``temperature``.
     ``plant`` (static): ``"longitudinal"`` or ``"full"``. ``yaw_rate_ref`` (static ``(low,
     high)`` rad/s): the yaw-rate reference ψ̇_ref, uniform on that range, applies from the
     sample's ``t_step`` on (0 before), with V_ref's step."""
@@ -207,7 +220,10 @@ def example_loss(index, u: Unconstrained, base: ControllerParams, seed, dist: mc
     k_params, _, k_noise = jax.random.split(key, 3)  # the same streams as the Monte-Carlo's
     p = mc.sample_params(k_params, dist, scenario)
     robot = mc.perturbed_robot(p, nominal)
-    ctrl = to_controller(u, base, fields)._replace(temperature=temperature)
+    if isinstance(base, Controller):  # any law: its own parameterisation
+        ctrl = base.replace(params=base.constrain(u, base.params))
+    else:  # the paper's law, the fields of ``fields``
+        ctrl = to_controller(u, base, fields)
     if plant == "full":
         init = full.rolling_state(robot, pitch=p.initial_pitch, v=p.v_initial)
     elif plant == "longitudinal":
@@ -228,22 +244,23 @@ def example_loss(index, u: Unconstrained, base: ControllerParams, seed, dist: mc
 
     def reduce(acc, row, k, was_stopped, bad):
         total, tau_prev = acc
+        tau = total_torque(row)
         on = (k < horizon).astype(total.dtype)
         slip = jnp.mean(row.slip)
         barrier = jax.nn.softplus((jnp.abs(row.pitch) - theta0) / width) ** 2
         scale = 2 * nominal.torque_max
         term = (weights.pitch * row.pitch**2 + weights.tracking * (row.v - row.v_ref) ** 2
                 + weights.slip * slip**2
-                + weights.effort * (row.info.tau / scale) ** 2
+                + weights.effort * (tau / scale) ** 2
                 + weights.fall * barrier
-                + weights.chatter * ((row.info.tau - tau_prev) / scale) ** 2
+                + weights.chatter * ((tau - tau_prev) / scale) ** 2
                 + weights.yaw * (row.yaw_rate - row.yaw_rate_ref) ** 2)
-        return total + on * term, row.info.tau
+        return total + on * term, tau
 
     total, _ = sim.simulate_reduce(
         plant, init, reference, steps, robot, mc.sample_surface(p), ctrl, reduce,
         (jnp.zeros(()), jnp.zeros(())), mc.sample_sensors(p), k_noise,
-        ContactSmoothing(friction=friction_temperature), remat=remat)
+        ContactSmoothing(friction=friction_temperature), remat=remat, temperature=temperature)
     return total / jnp.maximum(jnp.minimum(horizon, steps), 1)
 
 
