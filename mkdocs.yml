@@ -64,6 +64,7 @@ nav:
       - Monte-Carlo robustness: guide/monte_carlo.md
       - Gradient tuning: guide/tuning.md
       - The frozen controller and the C header: guide/frozen.md
+      - Write your own controller: guide/controllers.md
       - Beyond the paper: guide/beyond.md
   - Benchmarks: benchmarks.md
   - API reference:

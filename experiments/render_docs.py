@@ -499,6 +499,77 @@ def render_tuning(family: str) -> str:
     return "\n".join(lines)
 
 
+def render_controller_comparison(_: str = "") -> str:
+    """The user laws against the paper's three (``compare_controllers.py``'s comparison.json)."""
+    path = RESULTS / "controllers" / "comparison.json"
+    if not path.exists():
+        return "not measured"
+    doc = load(path)
+    commit, date, mach, command = provenance_cells(doc)
+    rows = doc["scenarios"]
+    names = doc["controllers"]
+    scenarios = list(dict.fromkeys(r["scenario"] for r in rows))
+    trials = next((r["realistic"]["trials"] for r in rows if "realistic" in r), None)
+    lines = [f"`experiments/results/controllers/comparison.json`: {mach}, {date}, commit {commit}; "
+             f"command {command}. Each cell: the ideal-sensor outcome (upright or fell, largest "
+             f"|θ|) and the survivors of {trials} realistic-sensor trials.", "",
+             "| controller | " + " | ".join(scenarios) + " |",
+             "|---|" + "---|" * len(scenarios)]
+    for n in names:
+        cells = []
+        for s in scenarios:
+            r = next(x for x in rows if x["controller"] == n and x["scenario"] == s)
+            ideal = "fell" if r["ideal"]["fell"] else "upright"
+            real = r.get("realistic")
+            tail = f", {real['survived']}/{real['trials']}" if real else ""
+            cells.append(f"{ideal} ({r['ideal']['max_abs_pitch_deg']:.1f}°){tail}")
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    studies = doc["studies"]
+    mc = studies["monte_carlo_paper_ice"]
+    lines += ["", "Monte-Carlo on the paper's ice (survival, Wilson 95 % interval):", "",
+              "| controller | " + " | ".join(mc) + " |", "|---|" + "---|" * len(mc)]
+    for n in names:
+        cells = []
+        for entry in mc.values():
+            if entry["status"] != "measured" or n not in entry["survival"]:
+                cells.append("not run")
+                continue
+            lo, hi = entry["survival_ci95"][n] or (None, None)
+            cells.append(f"{entry['survival'][n]:.3f} [{fixed(lo, 3)}, {fixed(hi, 3)}]")
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    tol = studies["sensor_tolerance"]
+    if tol["status"] == "measured" and tol.get("cliffs"):
+        channels = list(tol["cliffs"])
+        lines += ["", "Sensor-tolerance cliffs (the first level at which survival drops below "
+                  "0.5; > the grid's top when it never does):", "",
+                  "| controller | " + " | ".join(channels) + " |",
+                  "|---|" + "---|" * len(channels)]
+        for n in names:
+            cells = []
+            for ch in channels:
+                c = tol["cliffs"][ch].get(n)
+                if c is None:
+                    cells.append("not run")
+                else:
+                    lvl = c.get("first_failing_level")
+                    cells.append("none" if lvl is None else f"{lvl:g}")
+            lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    else:
+        lines += ["", f"Sensor-tolerance cliffs: not run (`{tol['command']}`)."]
+    lines += ["", "Tuning runs (exact held-out loss; lower is better):", "",
+              "| controller | initial | tuned | paper's proposed | survival tuned | command |",
+              "|---|---|---|---|---|---|"]
+    for n, entry in studies["tuning"].items():
+        if entry["status"] != "measured" or not entry.get("held_out"):
+            lines.append(f"| {n} | not run | | | | `{entry['command']}` |")
+            continue
+        h = entry["held_out"]
+        lines.append(f"| {n} | {h['initial']['loss']:.5f} | {h['tuned']['loss']:.5f} | "
+                     f"{h['paper']['loss']:.5f} | {h['tuned']['survival']:.3f} | "
+                     f"`{entry['command']}` |")
+    return "\n".join(lines)
+
+
 RENDERERS = {
     "provenance": render_provenance,
     "realistic_matrix": render_realistic_matrix,
@@ -514,6 +585,7 @@ RENDERERS = {
     "bench_latency": render_bench_latency,
     "tuning": render_tuning,
     "mc_scaling": render_mc_scaling,
+    "controller_comparison": render_controller_comparison,
 }
 """Renderer of each block kind; a block ``kind:argument`` calls ``RENDERERS[kind](argument)``."""
 

@@ -225,6 +225,9 @@ def test_guide_python_runs_and_holds(monkeypatch, capsys):
     assert float(np.max(np.abs(np.asarray(ns["traj"].pitch)))) < math.radians(50)  # upright
     ns = run_blocks(DOCS / "guide" / "frozen.md", {})
     assert ns["ctrl"].last_info["fault"] is None and ns["scheduled"].config.schedule is not None
+    ns = run_blocks(DOCS / "guide" / "controllers.md", {})
+    assert not bool(ns["traj"].fallen[-1]) and bool(ns["traj_off"].fallen[-1])  # as the page says
+    assert float(ns["traj"].info["gate"].min()) < 0.5  # the traction layer acted on the ice
     ns = run_blocks(DOCS / "robot.md", {})
     assert ns["robot"].m_body == 12.0 and ns["path"].exists()
     capsys.readouterr()
@@ -233,7 +236,7 @@ def test_guide_python_runs_and_holds(monkeypatch, capsys):
 def test_every_page_with_python_is_run():
     """A page that gains a python block must be added to the tests above."""
     run = {"README.md", "docs/guide/models.md", "docs/guide/linear.md", "docs/guide/sensing.md",
-           "docs/guide/frozen.md", "docs/robot.md"}
+           "docs/guide/frozen.md", "docs/guide/controllers.md", "docs/robot.md"}
     with_python = {str(p.relative_to(ROOT)) for p in PAGES if python_blocks(p)}
     assert with_python == run
 
