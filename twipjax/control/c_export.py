@@ -14,9 +14,16 @@ The four longitudinal gains and η* are read every period from the gain schedule
 K_P_v, K_I_v, eta*) at the period's V = r ω̄ and μ̂, with the interpolation of
 :mod:`twipjax.control.schedule`; a constant file becomes a 1×1 table (the constant law exactly).
 
+A frozen ``residual`` MLP (:mod:`twipjax.control.residual`) becomes constant arrays
+(``TWIP_W1[TWIP_N_HIDDEN][TWIP_N_FEATURES]``, ``TWIP_B1``, ``TWIP_W2``, ``TWIP_B2``, the feature
+centre and scale, ``TWIP_OUTPUT_SCALE``) and a loop in ``twip_step`` that adds Δτ to τ before the
+split and the clip (``out.residual`` holds Δτ, ``out.tau`` the sum); a file without one renders
+exactly as before the residual existed.
+
 Precision: ``TWIP_REAL`` (every constant, state and intermediate) is ``double`` unless defined
 before the include; ``-DTWIP_REAL=float`` builds the single-precision runtime for an MCU's FPU
-(``TWIP_SIN``/``TWIP_COS``/``TWIP_FABS`` become ``sinf``/``cosf``/``fabsf``; literals are typed by
+(``TWIP_SIN``/``TWIP_COS``/``TWIP_FABS``, and ``TWIP_TANH`` of a residual, become
+``sinf``/``cosf``/``fabsf``/``tanhf``; literals are typed by
 ``TWIP_C``; it compiles clean under ``-Wdouble-promotion -Wconversion``). The encoder angles,
 their last readings and their increments are ``TWIP_ANGLE`` = ``double`` in every build, so the
 unwrapping stays exact far from zero; each increment is converted to ``TWIP_REAL`` once it is
@@ -37,7 +44,13 @@ from __future__ import annotations
 import math
 
 from twipjax.control.defaults import MODES
-from twipjax.control.frozen import SCHEDULE_KNOTS, SCHEDULE_TABLES, FrozenConfig, schedule_tables
+from twipjax.control.frozen import (
+    RESIDUAL_FEATURES,
+    SCHEDULE_KNOTS,
+    SCHEDULE_TABLES,
+    FrozenConfig,
+    schedule_tables,
+)
 
 
 def _c(x: float) -> str:
@@ -57,11 +70,68 @@ def _c_array(values, real: bool = False) -> str:
     return f"TWIP_C({_c(values)})" if real else _c(values)
 
 
+def _residual_parts(config: FrozenConfig) -> dict:
+    """The header's text for the residual MLP (module docstring), each piece empty without one (so
+    a file without a residual renders exactly as before the residual existed)."""
+    res = config.residual
+    if res is None:
+        return dict.fromkeys(("kind", "tanh", "constants", "output", "trip", "declarations",
+                              "step", "checked", "u_vel"), "")
+    hidden, n_checked = len(res["b1"]), 28
+    rows = ",\n    ".join(_c_array(row, True) for row in res["w1"])
+    constants = "\n".join([
+        "",
+        "/* the residual MLP (twipjax.control.residual): f = (s - centre) * scale over the features",
+        " * " + ", ".join(RESIDUAL_FEATURES) + ";",
+        " * Delta tau = OUTPUT_SCALE * (W2 . tanh(W1 f + B1) + B2), N*m, added to tau before the split */",
+        f"#define TWIP_N_FEATURES {len(RESIDUAL_FEATURES)}",
+        f"#define TWIP_N_HIDDEN {hidden}",
+        "static const TWIP_REAL TWIP_FEATURE_CENTRE[TWIP_N_FEATURES] = "
+        f"{_c_array(res['feature_centre'], True)};",
+        "static const TWIP_REAL TWIP_FEATURE_SCALE[TWIP_N_FEATURES] = "
+        f"{_c_array(res['feature_scale'], True)};",
+        f"static const TWIP_REAL TWIP_OUTPUT_SCALE = TWIP_C({_c(res['output_scale'])});  /* N*m */",
+        f"static const TWIP_REAL TWIP_W1[TWIP_N_HIDDEN][TWIP_N_FEATURES] = {{\n    {rows}}};",
+        f"static const TWIP_REAL TWIP_B1[TWIP_N_HIDDEN] = {_c_array(res['b1'], True)};",
+        f"static const TWIP_REAL TWIP_W2[TWIP_N_HIDDEN] = {_c_array(res['w2'], True)};",
+        f"static const TWIP_REAL TWIP_B2 = TWIP_C({_c(res['b2'])});"])
+    step = """
+    /* the residual MLP: tau' = tau + Delta tau (the same order of operations as the runtime) */
+    feat[0] = in->pitch; feat[1] = in->pitch_rate; feat[2] = e_v; feat[3] = vel_int;
+    feat[4] = indicator; feat[5] = gate; feat[6] = tau_max; feat[7] = tau;
+    for (kf = 0; kf < TWIP_N_FEATURES; ++kf)
+        feat[kf] = (feat[kf] - TWIP_FEATURE_CENTRE[kf]) * TWIP_FEATURE_SCALE[kf];
+    mlp = TWIP_C(0.0);
+    for (jh = 0; jh < TWIP_N_HIDDEN; ++jh) {
+        hidden = TWIP_C(0.0);
+        for (kf = 0; kf < TWIP_N_FEATURES; ++kf) hidden += TWIP_W1[jh][kf] * feat[kf];
+        mlp += TWIP_W2[jh] * TWIP_TANH(hidden + TWIP_B1[jh]);
+    }
+    residual = TWIP_OUTPUT_SCALE * (mlp + TWIP_B2);
+    tau_paper = tau;
+    tau = tau_paper + residual;"""
+    return {
+        "kind": f", residual MLP ({hidden} hidden units)",
+        "tanh": ("\n#define TWIP_TANH tanhf", "\n#define TWIP_TANH tanh"),
+        "constants": constants,
+        "output": "\n    TWIP_REAL residual;                  /* N*m, the MLP's Delta tau (in tau) */",
+        "trip": "\n    out->residual = TWIP_C(0.0);",
+        "declarations": "\n    TWIP_REAL feat[TWIP_N_FEATURES], hidden, mlp, residual, tau_paper;"
+                        "\n    int jh, kf;",
+        "step": step,
+        "checked": (n_checked, ", tau_paper, residual"),
+        "u_vel": "\n    out->residual = residual;",
+    }
+
+
 def c_header(config: FrozenConfig) -> str:
     """The header text for one frozen configuration (validated again, as the runtime does)."""
     if not isinstance(config, FrozenConfig):
         raise ValueError(f"expected a FrozenConfig, got {type(config).__name__}")
-    config = FrozenConfig.from_dict(config.to_dict())
+    try:  # a FrozenConfig built by hand gets the loader's checks too
+        config = FrozenConfig.from_dict(config.to_dict())
+    except (TypeError, AttributeError, KeyError) as e:
+        raise ValueError(f"malformed FrozenConfig: {e}") from None
     rob = config.robot
     sw = config.switching
     m_t = rob["m_body"] + 2.0 * rob["m_wheel"]
@@ -104,6 +174,11 @@ def c_header(config: FrozenConfig) -> str:
         + _c_array(tuple(tables[k] for k in SCHEDULE_TABLES), True) + ";"])
     kind = (f"gain schedule {len(speed)}x{len(friction)} over (V, mu)" if config.schedule
             is not None else "constant gains (a 1x1 table)")
+    mlp = _residual_parts(config)
+    kind += mlp["kind"]
+    tanh_f, tanh_d = mlp["tanh"] or ("", "")
+    n_checked, more_checked = mlp["checked"] or (26, "")
+    tau_paper = "tau_paper" if config.residual is not None else "tau"
     prov = {k: _comment_text(v) for k, v in config.provenance.items()}
     return f"""/* twip_controller.h -- generated by twipjax {prov.get('twipjax_version')} (do not edit).
  * Frozen exact controller, mode '{config.mode}', {kind}, source: {prov.get('source')},
@@ -136,11 +211,11 @@ def c_header(config: FrozenConfig) -> str:
 #if TWIP_PASTE_(TWIP_KIND_, TWIP_REAL) == 1
 #define TWIP_SIN sinf
 #define TWIP_COS cosf
-#define TWIP_FABS fabsf
+#define TWIP_FABS fabsf{tanh_f}
 #elif TWIP_PASTE_(TWIP_KIND_, TWIP_REAL) == 2
 #define TWIP_SIN sin
 #define TWIP_COS cos
-#define TWIP_FABS fabs
+#define TWIP_FABS fabs{tanh_d}
 #else
 #error "TWIP_REAL must be float or double"
 #endif
@@ -151,7 +226,7 @@ def c_header(config: FrozenConfig) -> str:
 #define TWIP_MODE {MODES[config.mode]}
 
 {lines}
-{schedule}
+{schedule}{mlp["constants"]}
 
 typedef struct {{
     int started, fault;
@@ -174,7 +249,7 @@ typedef struct {{
 typedef struct {{
     TWIP_REAL torque[2];                 /* commands (left, right), N*m */
     TWIP_REAL u_pitch, u_vel, tau, tau_max, eta[2], limiter;
-    TWIP_REAL threshold, indicator, friction_estimate;
+    TWIP_REAL threshold, indicator, friction_estimate;{mlp["output"]}
     int fault;
 }} twip_outputs;
 
@@ -234,7 +309,7 @@ static inline void twip_trip_(twip_state *s, twip_outputs *out, int code) {{
     out->fault = code;
     out->torque[0] = out->torque[1] = TWIP_C(0.0);
     out->u_pitch = out->u_vel = out->tau = out->tau_max = out->limiter = TWIP_C(0.0);
-    out->eta[0] = out->eta[1] = TWIP_C(0.0);
+    out->eta[0] = out->eta[1] = TWIP_C(0.0);{mlp["trip"]}
 }}
 
 static inline int twip_inputs_finite_(const twip_inputs *in) {{
@@ -250,7 +325,7 @@ static inline void twip_step(twip_state *s, const twip_inputs *in, twip_outputs 
     TWIP_REAL e_yaw, yaw_int, u_yaw, force, pendulum, tau_max, gate, limited_input, bound, clipped;
     TWIP_REAL limited, tau, indicator, friction, demand, threshold, normal;
     TWIP_REAL k_p_theta, k_d_theta, k_p_v, k_i_v, eta_star, tv, tm;
-    int i, iv, iv1, jm, jm1;
+    int i, iv, iv1, jm, jm1;{mlp["declarations"]}
     if (s->fault) {{ twip_trip_(s, out, s->fault); return; }}
     if (!twip_inputs_finite_(in)) {{ twip_trip_(s, out, 1); return; }}
     if (TWIP_FABS(in->pitch) > TWIP_FALL_ANGLE) {{ twip_trip_(s, out, 2); return; }}
@@ -348,20 +423,20 @@ static inline void twip_step(twip_state *s, const twip_inputs *in, twip_outputs 
     tau = limited;
 #else
     tau = u_pitch + limited;
-#endif
+#endif{mlp["step"]}
     {{
-    const TWIP_REAL checked[26] = {{rate[0], rate[1], wacc[0], wacc[1], pacc, cacc, eta[0], eta[1],
+    const TWIP_REAL checked[{n_checked}] = {{rate[0], rate[1], wacc[0], wacc[1], pacc, cacc, eta[0], eta[1],
                                     vel_int, yaw_int, u_pitch, u_vel_cmd, u_yaw, force, pendulum,
                                     tau_max, indicator, friction, threshold, gate, tau, k_p_theta,
-                                    k_d_theta, k_p_v, k_i_v, eta_star}};
-    for (i = 0; i < 26; ++i) {{
+                                    k_d_theta, k_p_v, k_i_v, eta_star{more_checked}}};
+    for (i = 0; i < {n_checked}; ++i) {{
         if (!isfinite(checked[i])) {{ twip_trip_(s, out, 4); return; }}   /* overflow */
     }}
     }}
     out->torque[0] = twip_sat_(TWIP_C(0.5) * (tau - u_yaw));
     out->torque[1] = twip_sat_(TWIP_C(0.5) * (tau + u_yaw));
     out->u_pitch = u_pitch;
-    out->u_vel = tau - u_pitch;
+    out->u_vel = {tau_paper} - u_pitch;{mlp["u_vel"]}
     out->tau = tau;
     out->tau_max = tau_max;
     out->eta[0] = eta[0];

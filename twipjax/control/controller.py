@@ -343,7 +343,13 @@ def params_from_frozen(config, model: RobotParams | None = None) -> ControllerPa
     ``model`` supplies the robot fields a frozen file does not hold (I_1, I_3, track, ...); the
     frozen estimator constants and torque limit override it. A v4 gain schedule becomes
     ``schedule``; ``gains`` and ``eta_threshold`` (unused then) hold its first knot's values.
+    A file with a ``residual`` section is another law: a ``ValueError`` points to
+    :func:`twipjax.control.frozen.controller_from_config`.
     """
+    if getattr(config, "residual", None) is not None:
+        raise ValueError("params_from_frozen: this frozen file holds a residual MLP, which "
+                         "ControllerParams cannot carry; load it with twipjax.control.frozen."
+                         "controller_from_config (or residual.residual_from_frozen)")
     base = paper_robot() if model is None else model
     rob = base._replace(**config.robot, torque_max=config.torque_limit)
     schedule, gains, eta = None, config.gains, config.eta_threshold

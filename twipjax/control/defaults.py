@@ -43,3 +43,10 @@ SCHEDULE_SPEED_RANGE = (-100.0, 100.0)
 """m/s: where a gain schedule's speed knots may lie (beyond, a value is a typing error)."""
 SCHEDULE_FRICTION_RANGE = (0.0, 10.0)
 """Where a gain schedule's friction-in-use knots μ̂ may lie."""
+
+RESIDUAL_FEATURES = ("pitch", "pitch_rate", "velocity_error", "velocity_integral", "indicator",
+                     "limiter", "tau_max", "tau")
+"""The residual MLP's input features, in order (``control.residual``; frozen files' ``residual``
+section must list exactly these)."""
+MAX_RESIDUAL_HIDDEN = 4096
+"""Largest hidden width H of a frozen residual MLP (beyond, a file is refused)."""

@@ -37,6 +37,11 @@ File format (``frozen_controller.json``, schema ``twipjax.frozen_controller`` ve
          "friction_knots": [μ_0 < … < μ_{M−1}]   (1 <= M <= 64, each in [0, 10]),
          "K_P_theta", "K_D_theta", "K_P_v", "K_I_v", "eta_threshold":
              S lists of M numbers each (row s: speed knot s), in the constants' ranges},
+     "residual": {                               (optional; absent or null: none)
+         "features": RESIDUAL_FEATURES, exactly, in order,
+         "feature_centre", "feature_scale": F numbers each (feature units, 1 / unit),
+         "output_scale": σ_τ N·m (> 0), "w1": H lists of F numbers (1 <= H <= 4096),
+         "b1", "w2": H numbers each, "b2": a number   (every number within ±1e6)},
      "provenance": {"twipjax_version", "git_commit", "source", "loss", "seed"}}
 
 With a ``gain_schedule`` object the four longitudinal gains and η* live only in its tables: the
@@ -46,6 +51,31 @@ friction in use μ̂ (this period's, as the switch uses it), bilinearly, clamped
 range (:mod:`twipjax.control.schedule` states the formula; :func:`knot_cell` and
 :func:`bilinear` are its float port). A constant file (``null``) runs the same code on a 1×1
 table, which is the constant law exactly. Version 1–3 files have no ``gain_schedule``.
+
+A ``residual`` section adds the learned residual of :mod:`twipjax.control.residual` to the
+paper's total torque before the split and the clip, ``τ' = τ + σ_τ (W₂ tanh(W₁ f + b₁) + b₂)``
+with ``f = (s − centre) ⊙ scale`` over this period's signals ``s`` = (θ, θ̇, V_ref − r ω̄,
+∫(V_ref − r ω̄) dt, ζ, gate, τ̂_max, τ) (:func:`residual_torque` is its float port). Files
+without one load, run and render exactly as before the section existed.
+
+The contract for an arbitrary user controller. ``FrozenController`` and the C header
+(:mod:`twipjax.control.c_export`) run two laws only, each at temperature 0: the paper's law
+(:func:`twipjax.control.controller.paper_law`, any mode and variant) and the paper's law plus the
+residual MLP (:func:`twipjax.control.residual.residual_controller`).
+:func:`config_from_controller` freezes either (any other law is a ``ValueError``), and
+:func:`controller_from_config` gives the JAX law back. Both runtimes read, every period, the
+eleven inputs of :meth:`FrozenController.step` in that order and those units (SI; pitch forward
+lean positive; encoders relative to the body, may wrap; IMU in the eq. (7) convention; the
+measured torque of the previous command), which are the fields of
+:class:`twipjax.dynamics.sensors.Measurement` plus the two set-points of
+:class:`~twipjax.control.interface.Reference`. For a law of your own (a
+:class:`~twipjax.control.interface.Controller`) write its runtime in your language: ``init``
+once from the first measurement (and the known wheel rates) and ``step`` once a period, on the
+same inputs in the same conventions, returning the (left, right) wheel torques in N·m. Test it
+against the JAX law in closed loop with :func:`twipjax.sim.external_loop` (the JAX plant and
+sensors, your runtime computing the torques; ``tests/c_closed_loop.py`` does this for the C
+header), and on recorded JAX trajectories (``tests/test_frozen_residual.py``), with a stated
+tolerance.
 
 ``switching`` is the proposed limiter's switch (plain, hysteresis, filtered indicator, blend,
 friction-adaptive threshold; see :mod:`twipjax.control.controller`). Version 1 files (no
@@ -67,6 +97,7 @@ from twipjax.control.defaults import (
     CONTROL_PERIOD,
     ENCODER_PERIOD,
     FALL_ANGLE_DEG,
+    MAX_RESIDUAL_HIDDEN,
     MAX_SCHEDULE_KNOTS,
     MODES,
     MTT_SLEW_RATE,
@@ -75,6 +106,7 @@ from twipjax.control.defaults import (
     PAPER_GAINS,
     PAPER_YAW_GAINS,
     PLAIN_SWITCHING,
+    RESIDUAL_FEATURES,
     SCHEDULE_FRICTION_RANGE,
     SCHEDULE_SPEED_RANGE,
     WHEEL_RATE_SOURCES,
@@ -111,6 +143,9 @@ LEGACY_WHEEL_RATE_SOURCE = "pitch_difference"
 SCHEDULE_KNOTS = ("speed_knots_m_s", "friction_knots")
 SCHEDULE_TABLES = GAIN_NAMES + ("eta_threshold",)
 """A v4 ``gain_schedule``'s knot lists and its S × M tables (in the C header's table order)."""
+RESIDUAL_FIELDS = ("features", "feature_centre", "feature_scale", "output_scale", "w1", "b1", "w2",
+                   "b2")
+"""A v4 ``residual`` section's fields (module docstring), in the file's order."""
 PROVENANCE_FIELDS = ("twipjax_version", "git_commit", "source", "loss", "seed")
 NON_FINITE_INTERMEDIATE = "non-finite intermediate"
 """Fault reason (C code 4): a finite but huge input overflowed an estimate or an integrator."""
@@ -154,6 +189,10 @@ FIELD_RANGES["gain_schedule.eta_threshold"] = FIELD_RANGES["eta_threshold"]
 ``gain_schedule`` list or table applies its range to each entry). Outside it a value is a typing
 error, and the extremes of the double range (denormals, 1e308) would make the
 runtime's constants overflow or vanish: the loader refuses them with a ``ValueError``."""
+RESIDUAL_RANGES = {f"residual.{k}": (-1e6, 1e6, False, False) for k in RESIDUAL_FIELDS[1:]}
+RESIDUAL_RANGES["residual.output_scale"] = (0.0, 1e6, True, False)
+"""The optional ``residual`` section's ranges, as :data:`FIELD_RANGES` (a list applies its range
+to each entry): a weight beyond ±1e6 is a typing error and would overflow the float build."""
 MAX_TEXT = 1000
 """Longest provenance string accepted (characters)."""
 
@@ -227,6 +266,51 @@ def _schedule(doc) -> dict:
     return out
 
 
+def _numbers(raw, name, n, what) -> tuple:
+    """``n`` numbers of the ``residual`` section, each in the field's range."""
+    if not isinstance(raw, list) or len(raw) != n:
+        raise ValueError(f"field {name!r}: expected a list of {n} numbers ({what})")
+    low, high, low_open, high_open = RESIDUAL_RANGES[name.split("[")[0]]
+    return tuple(number_in(x, f"{name}[{i}]", low, high, low_open=low_open, high_open=high_open)
+                 for i, x in enumerate(raw))
+
+
+def _residual(raw) -> dict:
+    """The validated v4 ``residual`` section (module docstring): shapes, then every number."""
+    if not isinstance(raw, dict):
+        raise ValueError("field 'residual': expected an object or null")
+    _no_unknown(raw, RESIDUAL_FIELDS, "residual")
+    for k in RESIDUAL_FIELDS:
+        if k not in raw:
+            raise ValueError(f"field 'residual.{k}': missing")
+    if raw["features"] != list(RESIDUAL_FEATURES):
+        raise ValueError(f"field 'residual.features': expected {list(RESIDUAL_FEATURES)} in this "
+                         "order (twipjax.control.residual.FEATURES), got "
+                         f"{str(raw['features'])[:200]}")
+    f = len(RESIDUAL_FEATURES)
+    w1 = raw["w1"]
+    if not isinstance(w1, list) or not w1:
+        raise ValueError(f"field 'residual.w1': expected H lists (one per hidden unit, 1 <= H <= "
+                         f"{MAX_RESIDUAL_HIDDEN}) of {f} numbers (one per feature)")
+    hidden = len(w1)
+    if hidden > MAX_RESIDUAL_HIDDEN:
+        raise ValueError(f"field 'residual.w1': {hidden} hidden units, more than the "
+                         f"{MAX_RESIDUAL_HIDDEN} a frozen file may hold")
+    per_feature, per_unit = f"one per feature of {f}", f"one per hidden unit, H = {hidden}"
+    return {
+        "features": RESIDUAL_FEATURES,
+        "feature_centre": _numbers(raw["feature_centre"], "residual.feature_centre", f,
+                                   per_feature),
+        "feature_scale": _numbers(raw["feature_scale"], "residual.feature_scale", f, per_feature),
+        "output_scale": number_in(raw["output_scale"], "residual.output_scale",
+                                  *RESIDUAL_RANGES["residual.output_scale"][:2], low_open=True),
+        "w1": tuple(_numbers(row, f"residual.w1[{j}]", f, per_feature) for j, row in enumerate(w1)),
+        "b1": _numbers(raw["b1"], "residual.b1", hidden, per_unit),
+        "w2": _numbers(raw["w2"], "residual.w2", hidden, per_unit),
+        "b2": number_in(raw["b2"], "residual.b2", *RESIDUAL_RANGES["residual.b2"][:2]),
+    }
+
+
 def _provenance(prov) -> dict:
     if not isinstance(prov, dict):
         raise ValueError("field 'provenance': expected an object")
@@ -273,13 +357,18 @@ class FrozenConfig:
     # None, or {"speed_knots_m_s": (S,), "friction_knots": (M,), "K_P_theta", …, "eta_threshold":
     # S tuples of M floats}: the v4 gain schedule (module docstring)
     schedule: dict | None = None
+    # None, or {"features": RESIDUAL_FEATURES, "feature_centre": (F,), "feature_scale": (F,),
+    # "output_scale": σ_τ, "w1": H tuples of F, "b1": (H,), "w2": (H,), "b2": float}: the v4
+    # residual MLP (module docstring)
+    residual: dict | None = None
 
     def to_dict(self) -> dict:
         """The configuration as a current-version (v4) document, the inverse of :meth:`from_dict`.
 
         Field names and units are the file format's (module docstring): seconds, N·m, rad/s,
         degrees. With a gain schedule the ``gains`` section holds only the yaw gains and
-        ``eta_threshold`` is left out; an older version's configuration is written as v4.
+        ``eta_threshold`` is left out; an older version's configuration is written as v4. The
+        ``residual`` section is written only when there is one.
         """
         scheduled = self.schedule is not None
         gains = dict(zip(YAW_GAIN_NAMES, self.yaw_gains)) if scheduled else \
@@ -306,6 +395,10 @@ class FrozenConfig:
             "gain_schedule": None if not scheduled else {
                 **{k: list(self.schedule[k]) for k in SCHEDULE_KNOTS},
                 **{k: [list(row) for row in self.schedule[k]] for k in SCHEDULE_TABLES}},
+            **({} if self.residual is None else {"residual": {
+                k: (float(v) if k in ("output_scale", "b2") else
+                    [list(row) for row in v] if k == "w1" else list(v))
+                for k, v in ((k, self.residual[k]) for k in RESIDUAL_FIELDS)}}),
             "provenance": dict(self.provenance),
         }
 
@@ -330,7 +423,7 @@ class FrozenConfig:
         _no_unknown(doc, ("schema", "version", "mode", "control_period_s", "gains", "alpha",
                           "robot", "torque_limit_nm", "signal_processing", "provenance")
                     + (() if v1 else ("switching",)) + (() if scheduled else ("eta_threshold",))
-                    + (("gain_schedule",) if version >= 4 else ()), "")
+                    + (("gain_schedule", "residual") if version >= 4 else ()), "")
         mode = _choice(doc, "mode", MODES)
         dt = _number(doc, "control_period_s", "")
         g = _section(doc, "gains")
@@ -369,6 +462,7 @@ class FrozenConfig:
             for k, f in SWITCHING_FIELDS.items():
                 switching[f] = _number(sw, k, "switching")
         schedule = _schedule(doc) if scheduled else None
+        residual = _residual(doc["residual"]) if doc.get("residual") is not None else None
         prov = _provenance(doc.get("provenance", {}))
         return FrozenConfig(
             mode=mode, dt=dt, gains=gains, yaw_gains=yaw, eta_threshold=eta, alpha=alpha,
@@ -377,7 +471,7 @@ class FrozenConfig:
             max_wheel_speed=proc["max_wheel_speed_rad_s"], fall_angle_deg=proc["fall_angle_deg"],
             provenance=prov, switching=switching,
             wheel_rate_source=proc["wheel_rate_source"], encoder_period=period,
-            schedule=schedule,
+            schedule=schedule, residual=residual,
         )
 
 
@@ -445,6 +539,90 @@ def config_from_params(params, provenance: dict | None = None) -> FrozenConfig:
         "provenance": prov,
     }
     return FrozenConfig.from_dict(doc)
+
+
+def config_from_controller(controller, provenance: dict | None = None) -> FrozenConfig:
+    """Freeze a :class:`twipjax.control.interface.Controller` at T = 0, for the laws this runtime
+    runs (module docstring, "the contract for an arbitrary user controller"):
+
+    * the paper's law (:func:`twipjax.control.controller.paper_law`, any mode and variant; a bare
+      ``ControllerParams`` is shorthand for it): :func:`config_from_params`;
+    * the residual law (:func:`twipjax.control.residual.residual_controller`): its paper part
+      through :func:`config_from_params`, plus the ``residual`` section.
+
+    Any other law is a ``ValueError``: it has no frozen runtime, and its author writes one. The
+    law is recognised by its ``init``/``step`` functions and its parameters' type (a wrapper
+    around them is another law). JAX is imported here only (the caller holds a Controller).
+    """
+    import numpy as np
+
+    from twipjax.control.controller import ControllerParams, paper_init, paper_step
+    from twipjax.control.interface import Controller
+    from twipjax.control.residual import ResidualParams, residual_init, residual_step
+
+    if isinstance(controller, ControllerParams):
+        return config_from_params(controller, provenance)
+    if not isinstance(controller, Controller):
+        raise ValueError(f"config_from_controller: expected a twipjax.control.interface."
+                         f"Controller, got {type(controller).__name__}")
+    params = controller.params
+    if (controller.init, controller.step) == (paper_init, paper_step) \
+            and isinstance(params, ControllerParams):
+        return config_from_params(params, provenance)
+    if (controller.init, controller.step) == (residual_init, residual_step) \
+            and isinstance(params, ResidualParams):
+        base = config_from_params(params.base, provenance)
+        mlp = params.mlp
+
+        def floats(x):
+            return [float(v) for v in np.asarray(x, dtype=float).reshape(-1)]
+
+        section = {"features": list(RESIDUAL_FEATURES),
+                   "feature_centre": floats(params.feature_centre),
+                   "feature_scale": floats(params.feature_scale),
+                   "output_scale": float(params.output_scale),
+                   "w1": [floats(row) for row in np.asarray(mlp.w1, dtype=float)],
+                   "b1": floats(mlp.b1), "w2": floats(mlp.w2), "b2": float(mlp.b2)}
+        return FrozenConfig.from_dict({**base.to_dict(), "residual": section})
+    raise ValueError(
+        f"controller {controller.name!r}: this law has no frozen runtime (FrozenController and the C "
+        "header run the paper's law and the paper's law plus the residual MLP only); write its "
+        "runtime as twipjax.control.frozen's module docstring describes (the contract for an "
+        "arbitrary user controller) and test it against the JAX law with "
+        "twipjax.sim.external_loop")
+
+
+def controller_from_config(config: FrozenConfig, model=None):
+    """The JAX :class:`~twipjax.control.interface.Controller` of a frozen configuration, the
+    inverse of :func:`config_from_controller`: the paper's law of
+    :func:`twipjax.control.controller.params_from_frozen`, or with a ``residual`` section the
+    residual law (:func:`twipjax.control.residual.residual_from_frozen`). ``model`` supplies the
+    robot fields a file does not hold (default: the paper's robot). Imports JAX."""
+    from twipjax.control.controller import paper_law, params_from_frozen
+    from twipjax.control.residual import residual_from_frozen
+
+    if not isinstance(config, FrozenConfig):
+        raise ValueError(f"expected a FrozenConfig, got {type(config).__name__}")
+    if config.residual is not None:
+        return residual_from_frozen(config, model)
+    return paper_law(params_from_frozen(config, model))
+
+
+def residual_torque(residual: dict, signals) -> float:
+    """Δτ (N·m) of the residual MLP on one period's raw ``signals`` (in
+    :data:`~twipjax.control.defaults.RESIDUAL_FEATURES` order): the exact float port of
+    :func:`twipjax.control.residual.residual_step`'s ``σ_τ (W₂ tanh(W₁ f + b₁) + b₂)``, summed
+    left to right in plain loops (as the C header; ``sum`` of floats is compensated from Python
+    3.12 on, so it is not used)."""
+    centre, scale = residual["feature_centre"], residual["feature_scale"]
+    f = [(x - c) * k for x, c, k in zip(signals, centre, scale)]
+    out = 0.0
+    for row, b, w in zip(residual["w1"], residual["b1"], residual["w2"]):
+        acc = 0.0
+        for wk, fk in zip(row, f):
+            acc += wk * fk
+        out += w * math.tanh(acc + b)
+    return residual["output_scale"] * (out + residual["b2"])
 
 
 def unwrap_increment(delta: float, period: float) -> float:
@@ -539,6 +717,7 @@ class FrozenController:
         tables = schedule_tables(c)
         self._speed_knots, self._friction_knots = (tables[k] for k in SCHEDULE_KNOTS)
         self._tables = tuple(tables[k] for k in SCHEDULE_TABLES)
+        self._residual = c.residual
         self.reset()
 
     # -- construction -------------------------------------------------------------------------
@@ -604,7 +783,7 @@ class FrozenController:
     def _trip(self, reason: str):
         self.fault = reason
         self.last_info = {"fault": reason, "u_pitch": 0.0, "u_vel": 0.0, "tau": 0.0,
-                          "tau_max": 0.0, "eta": (0.0, 0.0), "limiter": 0.0}
+                          "tau_max": 0.0, "eta": (0.0, 0.0), "limiter": 0.0, "residual": 0.0}
         return 0.0, 0.0
 
     def step(self, v_ref, yaw_rate_ref, wheel_angle_left, wheel_angle_right, pitch, pitch_rate,
@@ -640,7 +819,8 @@ class FrozenController:
         The wheel rate is ``ω = Δφ_rel / dt + pitch_rate`` (``wheel_rate_source`` "gyro", the
         default) or ``(Δφ_rel + Δpitch) / dt`` ("pitch_difference", files of versions 1–2).
         Outputs: wheel torque commands (left, right), N·m, positive driving forward, always finite
-        and within ``±torque_limit_nm``. ``last_info`` holds the internal signals; a fault
+        and within ``±torque_limit_nm``. ``last_info`` holds the internal signals (with a residual,
+        ``tau`` is τ + Δτ and ``residual`` is Δτ, N·m); a fault
         latches zero torque until :meth:`reset`, with its reason in ``fault`` (C code in
         parentheses): a non-numeric or non-finite input or wheel rate (1), |pitch| >
         ``fall_angle_deg`` (2), |ω| > ``max_wheel_speed_rad_s`` (3), or a non-finite
@@ -733,13 +913,20 @@ class FrozenController:
         clipped = limited_input - max(limited_input - bound, 0.0) + max(-limited_input - bound, 0.0)
         limited = gate * clipped + (1.0 - gate) * limited_input
         tau = limited if mtte else u_pitch + limited
+        if self._residual is None:
+            residual, total = 0.0, tau
+        else:  # τ' = τ + Δτ, before the split and the clip (twipjax.control.residual)
+            residual = residual_torque(self._residual, (pitch, pitch_rate, e_v, vel_int, indicator,
+                                                        gate, tau_max, tau))
+            total = tau + residual
         lim = c.torque_limit
-        tau_l = min(max(0.5 * (tau - u_yaw), -lim), lim)
-        tau_r = min(max(0.5 * (tau + u_yaw), -lim), lim)
+        tau_l = min(max(0.5 * (total - u_yaw), -lim), lim)
+        tau_r = min(max(0.5 * (total + u_yaw), -lim), lim)
 
         if not all(map(math.isfinite, (*rate, *wacc, pacc, cacc, *eta, vel_int, yaw_int, u_pitch,
                                        u_vel_cmd, u_yaw, force, pendulum, tau_max, indicator, mu,
-                                       threshold, gate, tau, kp_th, kd_th, kp_v, ki_v, eta_star))):
+                                       threshold, gate, tau, kp_th, kd_th, kp_v, ki_v, eta_star,
+                                       residual, total))):
             return self._trip(NON_FINITE_INTERMEDIATE)
         self._enc = list(enc)
         self._pitch = pitch
@@ -754,7 +941,8 @@ class FrozenController:
         self._gate = gate
         self._mu = mu
         self.last_info = {
-            "fault": None, "u_pitch": u_pitch, "u_vel": tau - u_pitch, "tau": tau,
+            "fault": None, "u_pitch": u_pitch, "u_vel": tau - u_pitch, "tau": total,
+            "residual": residual,
             "tau_max": tau_max, "eta": eta, "limiter": gate, "u_yaw": u_yaw, "v_wheel": v_wheel,
             "threshold": threshold, "indicator": indicator, "friction_estimate": mu,
             "gains": (kp_th, kd_th, kp_v, ki_v), "eta_star": eta_star,

@@ -34,6 +34,7 @@ The limiter's temperature reaches the paper part; the MLP itself is smooth.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, NamedTuple
 
 import jax
@@ -45,13 +46,14 @@ from twipjax.control.controller import (
     init_state,
     paper_controller,
     paper_step,
+    params_from_frozen,
     validate_controller,
 )
+from twipjax.control.defaults import RESIDUAL_FEATURES
 from twipjax.control.interface import Controller, Reference
 from twipjax.dynamics.sensors import Measurement
 
-FEATURES = ("pitch", "pitch_rate", "velocity_error", "velocity_integral", "indicator", "limiter",
-            "tau_max", "tau")
+FEATURES = RESIDUAL_FEATURES
 """The residual's input features, in order (module docstring)."""
 
 FEATURE_SCALE = (10.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.1, 0.1)
@@ -194,6 +196,23 @@ def residual_controller(params: ResidualParams | None = None) -> Controller:
                       dt=float(params.base.dt), name="residual_mlp",
                       constrain=residual_constrain, unconstrain=residual_unconstrain,
                       validate=validate_residual, period=residual_period)
+
+
+def residual_from_frozen(config, model=None) -> Controller:
+    """The residual law of a :class:`twipjax.control.frozen.FrozenConfig` with a ``residual``
+    section (the inverse of :func:`twipjax.control.frozen.config_from_controller`); its paper part
+    is :func:`~twipjax.control.controller.params_from_frozen` of the rest (``model``: the robot
+    fields a file does not hold, default the paper's robot)."""
+    section = getattr(config, "residual", None)
+    if section is None:
+        raise ValueError("residual_from_frozen: the frozen configuration has no residual section")
+    base = params_from_frozen(dataclasses.replace(config, residual=None), model)
+    mlp = MLPParams(w1=np.array(section["w1"], dtype=float), b1=np.array(section["b1"], dtype=float),
+                    w2=np.array(section["w2"], dtype=float), b2=np.array(section["b2"], dtype=float))
+    return residual_controller(ResidualParams(
+        base=base, mlp=mlp, feature_centre=np.array(section["feature_centre"], dtype=float),
+        feature_scale=np.array(section["feature_scale"], dtype=float),
+        output_scale=float(section["output_scale"])))
 
 
 RESIDUAL = residual_controller()
