@@ -5,9 +5,10 @@
 
 Runs the paper's four scenarios of §4 (full plant) for pid, mtte, proposed (the paper's law
 through the :class:`~twipjax.control.interface.Controller` interface), ``lqr_traction``
-(:mod:`twipjax.control.lqr`) and ``residual_mlp`` (:mod:`twipjax.control.residual`, the tuned
-residual read from ``--residual``, a frozen file; without it the untrained residual, which is
-the paper's law exactly): with ideal sensors (outcomes in the paper's units) and under
+(:mod:`twipjax.control.lqr`) and the residual of :mod:`twipjax.control.residual`:
+``residual_tuned``, read from ``--residual`` (a frozen file; by default the committed tuning run's,
+when it exists), else ``residual_mlp``, the untrained residual, which is the paper's law
+exactly: with ideal sensors (outcomes in the paper's units) and under
 ``realistic_sensors()``, ``--trials`` seeded realisations a cell (trial j: ``fold_in(PRNGKey(0),
 j)``, common random numbers across controllers). It then collects the studies that run the same
 laws through their own scripts (the commands are in ``COMMANDS`` and in ``DIR/comparison.json``):
@@ -43,12 +44,12 @@ from twipjax.scenarios import SCENARIOS, paper_scenario, stack  # noqa: E402
 RESULTS = Path(__file__).parent / "results"
 SCHEMA = "twipjax.controller_comparison"
 PAPER = tuple(MODES)
-USER = ("lqr_traction", "residual_mlp")
+USER = ("lqr_traction", "residual_mlp", "residual_tuned")
 DEFAULT_TRIALS = 32
 
 # The studies of the other scripts, run on the same laws: (result file, command).
 LAWS = ("--controller twipjax.control.lqr:LQR_TRACTION "
-        "--controller twipjax.control.residual:tuned_residual")
+        "--controller tuned_laws:tuned_residual")
 COMMANDS = {
     "monte_carlo_paper_ice": {
         p: (f"monte_carlo_controllers/{p}/summary.json",
@@ -64,7 +65,7 @@ COMMANDS = {
         "lqr_traction": ("tune_lqr/summary.json",
                          "python experiments/tune.py --out experiments/results/tune_lqr "
                          "--controller twipjax.control.lqr:LQR_TRACTION"),
-        "residual_mlp": ("tune_residual/summary.json",
+        "residual_tuned": ("tune_residual/summary.json",
                          "python experiments/tune.py --out experiments/results/tune_residual "
                          "--controller twipjax.control.residual:RESIDUAL"),
     },
@@ -79,9 +80,9 @@ def laws(residual_file: str | None):
     if residual_file is None:
         out["residual_mlp"] = RESIDUAL
     else:
-        from twipjax.control.residual import residual_from_frozen
+        from tuned_laws import tuned_residual
 
-        out["residual_mlp"] = residual_from_frozen(residual_file)
+        out["residual_tuned"] = tuned_residual(residual_file)
     return out
 
 
@@ -132,7 +133,7 @@ def collect(results: Path) -> dict:
         return {"cliffs": doc.get("cliffs"), "provenance": doc.get("provenance")}
 
     def tune_pick(doc):
-        return {"heldout": doc.get("heldout"), "provenance": doc.get("provenance")}
+        return {"held_out": doc.get("held_out"), "provenance": doc.get("provenance")}
 
     out = {"monte_carlo_paper_ice": {p: entry(*c, mc_pick)
                                      for p, c in COMMANDS["monte_carlo_paper_ice"].items()},
