@@ -364,3 +364,28 @@ def test_reference_is_the_one_set_point_type():
 
     assert c.Reference is Reference and scenarios.Reference is Reference
     assert isinstance(paper_controller(), ControllerParams)
+
+
+def test_lqr_params_design_at_the_given_robot_and_defaults():
+    light = paper_robot(m_body=12.0)
+    p = lqr_params(light, q=(50.0, 2.0, 1.0, 0.02), r=0.05)
+    d = linear.lqi_design(light, (50.0, 2.0, 1.0, 0.02), 0.05)
+    np.testing.assert_allclose(p.gains, d.gains, rtol=1e-12)
+    assert not np.allclose(p.gains, lqr_params().gains)
+    assert p.wheel_radius == light.r and p.imu_offset == light.l_imu
+    assert p.torque_max == light.torque_max and p.dt == 1e-3
+    q = lqr_params()
+    assert (q.slip_threshold, q.slip_width, q.velocity_time_constant) == (0.1, 0.2, 0.5)
+    assert lqr_params(slip_threshold=0.3).slip_threshold == 0.3
+    # zero yaw gains and no encoder wrap are valid; integer input becomes float
+    ok = validate_lqr(q._replace(yaw_gains=np.zeros(2), encoder_period=0.0,
+                                 gains=np.array([1, 2, 3, 4])))
+    assert ok.gains.dtype == np.float64 and ok.encoder_period == 0.0
+    with pytest.raises(ValueError, match=r"got ControllerParams"):
+        validate_lqr(paper_controller())
+    with pytest.raises(ValueError, match=r"expected shape \(4,\), got \(3,\)"):
+        validate_lqr(q._replace(gains=np.zeros(3)))
+    with pytest.raises(ValueError, match=r"'encoder_period': must be >= 0, got -1.0"):
+        validate_lqr(q._replace(encoder_period=-1.0))
+    with pytest.raises(ValueError, match=r"'dt': must be a scalar > 0"):
+        validate_lqr(q._replace(dt=np.array([1e-3, 1e-3])))
