@@ -1,7 +1,8 @@
 """Batched Monte-Carlo robustness study over friction, reference, robot and sensor uncertainty.
 
     python experiments/monte_carlo.py --samples N --out DIR [--scenario random|acceleration|...]
-        [--controllers pid,mtte,proposed] [--robot robot.json] [--controller-params frozen.json]
+        [--controllers pid,mtte,proposed] [--controller module:object ...]
+        [--robot robot.json] [--controller-params frozen.json]
         [--backend analytic] [--plant longitudinal|full] [--seed S] [--chunk-size C]
         [--distributions dist.json] [--set field=value ...] [--x64]
         [--coordinator HOST:PORT --num-processes N --process-id I]
@@ -14,6 +15,19 @@ it at random moments). A chunk that is truncated, damaged or of the wrong length
 recomputed, never used; a damaged ``run.json`` is refused with a message. At the end: ``DIR/summary.json``
 (survival with Wilson 95 % intervals, quantiles, env-steps/s, the resolved configuration),
 ``DIR/samples.npz`` (sampled parameters and per-sample outcomes) and two figures.
+
+``--controller module:object`` (repeatable; ``experiments/_controllers.py``) adds a user law (a
+:class:`twipjax.control.interface.Controller`, at its default parameters and temperature 0) to
+the study under its ``name``, after the paper's laws that ``--controllers`` selects (which may
+then be empty, ``--controllers ""``). A name that two laws share, or that is pid, mtte or
+proposed, is refused before anything runs, as is a spec that does not load. The paper's laws run
+in one ``vmap`` as without the flag (their results are the same bits); each user law runs in a
+program of its own over the same samples, and its outcomes are further columns of every chunk,
+of samples.npz and of summary.json's ``controllers``. The resolved configuration records each
+law's spec, name, period and parameters (``user_controllers``) and lists every name in
+``controllers`` (the paper's first, in ``controller_params``' order), so resuming with other
+``--controller`` flags is refused as a different configuration. summary.json's ``steps`` is then
+the first law's and ``steps_per_controller`` gives each law's.
 
 Chunk sizing: a chunk holds ``min(--chunk-size, --samples)`` samples rounded up to the next
 multiple of LANES (32) × the local device count, so that every device gets a multiple of LANES
@@ -65,6 +79,7 @@ import numpy as np
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).parent))
+import _controllers as user_laws  # noqa: E402
 import _multiprocess as mpr  # noqa: E402
 from _common import (  # noqa: E402
     load_robot,
@@ -76,6 +91,7 @@ from _results import COMMITTED, add_check_argument, check  # noqa: E402
 
 from twipjax.control.controller import MODES, paper_controller, params_from_frozen  # noqa: E402
 from twipjax.control.frozen import FrozenController  # noqa: E402
+from twipjax.control.interface import stack_params  # noqa: E402
 from twipjax.jsonio import (  # noqa: E402
     atomic_write_json,
     atomic_write_text,
@@ -96,7 +112,10 @@ def parse_args(argv):
     ap.add_argument("--samples", type=int, required=True)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--scenario", default="random", choices=mc.SCENARIOS)
-    ap.add_argument("--controllers", default="pid,mtte,proposed")
+    ap.add_argument("--controllers", default="pid,mtte,proposed",
+                    help="the paper's laws to run, comma-separated (empty with --controller: "
+                         "only the user laws)")
+    user_laws.add_argument(ap, "one more entry of the study under its name (repeatable)")
     ap.add_argument("--robot", default=None, help="robot JSON (twipjax.robot schema)")
     ap.add_argument("--controller-params", default=None,
                     help="frozen_controller.json: replaces the paper's parameters (its mode is kept "
@@ -124,10 +143,16 @@ def parse_args(argv):
     if args.samples <= 0 or args.chunk_size <= 0:
         ap.error("--samples and --chunk-size must be positive")
     mpr.validate(ap, args)
+    if not any(c.strip() for c in args.controllers.split(",")) and not args.controller:
+        ap.error("--controllers: no controller selected (name some of pid,mtte,proposed, or add "
+                 "--controller module:object)")
+    user_laws.check_syntax(args.controller)
     return args
 
 
-def resolve(args):
+def resolve(args, users=()):
+    """``(config, dist, robot, ctrls)``: ``ctrls`` the paper's laws stacked (None when
+    --controllers selects none); ``users`` the loaded ``[(spec, Controller)]`` of --controller."""
     overrides = {}
     if args.distributions:
         doc = read_json(args.distributions)
@@ -149,6 +174,9 @@ def resolve(args):
     for n in names:
         if n not in MODES:
             raise ValueError(f"--controllers: unknown controller {n!r}; expected {sorted(MODES)}")
+    if not names and not users:
+        raise ValueError("--controllers: no controller selected (name some of "
+                         f"{sorted(MODES)}, or add --controller module:object)")
     plant = args.plant or ("full" if (dist.one_wheel_prob > 0 or args.scenario == "solo_wheel")
                            else "longitudinal")
     if args.backend == "mjx":
@@ -172,7 +200,10 @@ def resolve(args):
                                for k, v in c._asdict().items()} for c in ctrls],
         "controller_params_file": args.controller_params,
     }
-    return config, dist, robot, stack(ctrls)
+    if users:  # only then: a run without --controller keeps its configuration (and hash)
+        config["controllers"] = names + [c.name for _, c in users]
+        config["user_controllers"] = user_laws.describe(users)
+    return config, dist, robot, (stack(ctrls) if ctrls else None)
 
 
 def chunk_layout(samples: int, chunk_size: int, n_devices: int, lanes: int = LANES):
@@ -319,8 +350,14 @@ def main(argv=None):
     multi = cluster.num_processes > 1
     jax.config.update("jax_enable_x64", bool(args.x64))
     try:
-        config, dist, robot, ctrls = resolve(args)
+        # the user laws are imported here, after the runtime started (a module may touch JAX)
+        users = user_laws.load(args.controller, reserved=MODES)
+        config, dist, robot, ctrls = resolve(args, users)
         error = None
+    except SystemExit as e:  # a --controller that does not load: one line, no traceback
+        if not multi:
+            raise
+        error = str(e)
     except ValueError as e:
         if not multi:
             raise
@@ -328,8 +365,14 @@ def main(argv=None):
     cluster.agree("mc/resolve", error)
     names = config["controllers"]
     ftype = jnp.float64 if args.x64 else jnp.float32
-    ctrls = jax.tree.map(lambda x: jnp.asarray(x) if np.asarray(x).dtype.kind in "iub"
-                         else jnp.asarray(x, ftype), ctrls)
+    # One program per law: the paper's laws share one vmap as without --controller (the same
+    # bits), each user law has its own (a vmap runs one law with several parameter sets).
+    groups = []  # (names, controllers with a leading controller axis)
+    if ctrls is not None:
+        ctrls = user_laws.cast_floats(ctrls, ftype)
+        groups.append((names[: len(config["controller_params"])], ctrls))
+    for _, c in users:
+        groups.append(([c.name], user_laws.cast_floats(stack_params(c, [c.params]), ftype)))
     out = args.out
     chunks_dir = out / "chunks"
     digest = config_hash(config)
@@ -363,9 +406,25 @@ def main(argv=None):
             error = str(e)
     cluster.agree("mc/manifest_checked", error)
     chunks_dir.mkdir(parents=True, exist_ok=True)
-    steps = int(round(args.duration / float(np.asarray(ctrls.dt).reshape(-1)[0])))  # as run_sample
-    run = jax.jit(lambda idx: mc.run_chunk(idx, args.seed, dist, robot, ctrls, config["plant"],
-                                           args.scenario, args.duration))
+    group_steps = [int(round(args.duration / float(np.asarray(g.dt).reshape(-1)[0])))
+                   for _, g in groups]  # as run_sample
+    steps = group_steps[0]
+    steps_per = {n: st for (ns, _), st in zip(groups, group_steps) for n in ns}
+    steps_total = sum(len(ns) * st for (ns, _), st in zip(groups, group_steps))  # per sample
+    programs = [jax.jit(lambda idx, g=g: mc.run_chunk(idx, args.seed, dist, robot, g,
+                                                      config["plant"], args.scenario,
+                                                      args.duration))
+                for _, g in groups]
+
+    def run(idx):
+        """``(params, outcomes (chunk, C))``: every group's program, outcomes side by side."""
+        parts = [program(idx) for program in programs]
+        if len(parts) == 1:
+            return parts[0]
+        outs = [o for _, o in parts]
+        return parts[0][0], outs[0]._replace(**{
+            f: np.concatenate([np.asarray(getattr(o, f)) for o in outs], axis=1)
+            for f in outs[0]._fields})
     mine = set(process_chunks(n_chunks, cluster.num_processes, cluster.process_id))
 
     def valid(ci):  # samples of chunk ci with index < --samples
@@ -414,7 +473,8 @@ def main(argv=None):
     bar.close()
     if not multi:
         finish(args, out, names, config, digest, devices, chunk, n_chunks, steps, new_samples,
-               run_time, t_start)
+               run_time, t_start, steps_per=steps_per if users else None,
+               steps_total=steps_total)
         return
     # Every process's chunks are on disk (or it stopped early): process 0 reads them all back.
     cluster.publish(f"mc/work/{cluster.process_id}",
@@ -433,7 +493,8 @@ def main(argv=None):
     try:
         finish(args, out, names, config, digest, jax.devices(), chunk, n_chunks, steps,
                sum(w["new_samples"] for w in work), max(w["run_time_s"] for w in work), t_start,
-               processes=cluster.num_processes)
+               processes=cluster.num_processes, steps_per=steps_per if users else None,
+               steps_total=steps_total)
     except SystemExit as e:
         result = str(e) or "failed"
         raise
@@ -443,9 +504,11 @@ def main(argv=None):
 
 
 def finish(args, out, names, config, digest, devices, chunk, n_chunks, steps, new_samples,
-           run_time, t_start, processes=1):
+           run_time, t_start, processes=1, steps_per=None, steps_total=None):
     """Read every chunk back from disk (each checked against its SHA-256) and write summary.json,
-    samples.npz, the figures and DONE; only print how far it got if a chunk is still missing."""
+    samples.npz, the figures and DONE; only print how far it got if a chunk is still missing.
+    ``steps_per``: {name: control periods per run}, recorded when user laws ran;
+    ``steps_total``: the periods of one sample over every law (default: names × steps)."""
     chunks_dir = out / "chunks"
     finished = [i for i in (int(p.stem.split("_")[1]) for p in chunks_dir.glob("chunk_*.npz"))
                 if i < n_chunks]
@@ -462,11 +525,13 @@ def finish(args, out, names, config, digest, devices, chunk, n_chunks, steps, ne
     data = {k: np.concatenate([p[k] for p in parts])[: args.samples] for k in parts[0]}
     outcomes = {k[4:]: v for k, v in data.items() if k.startswith("out_")}
     stats = mc.summarize(outcomes, names)
-    env_steps = new_samples * len(names) * steps
+    env_steps = new_samples * (len(names) * steps if steps_total is None else steps_total)
     summary = {
         "schema": SCHEMA, "version": 1, "controllers": stats,
         "samples": args.samples, "simulated_samples": n_chunks * chunk,
-        "chunk_size": chunk, "chunks": n_chunks, "steps": steps, "env_steps": env_steps,
+        "chunk_size": chunk, "chunks": n_chunks, "steps": steps,
+        **({"steps_per_controller": steps_per} if steps_per is not None else {}),
+        "env_steps": env_steps,
         "env_steps_per_s": (env_steps / run_time) if run_time > 0 and env_steps else None,
         "env_steps_per_s_note": "this invocation's simulated samples (padding included) × "
                                 "controllers × steps per second of run time, compile included "

@@ -2,7 +2,7 @@
 gyro wheel-rate reconstruction.
 
     python experiments/sensor_tolerance.py --out DIR [--quick] [--trials N] [--seed S]
-        [--tuned frozen_controller.json] [--duration T]
+        [--tuned frozen_controller.json] [--duration T] [--controller module:object ...]
 
 For pid, mtte, proposed and the tuned controller (``--tuned``, default
 ``experiments/frozen_tuned/default.json`` when it exists), each with the wheel rate from the gyro
@@ -12,6 +12,14 @@ robot: :func:`twipjax.optimize.sensor_tolerance.paper_ice`), it measures surviva
 intervals over ``--trials`` seeded examples per level of each channel of
 :data:`twipjax.optimize.sensor_tolerance.CHANNELS`, all other sensors perfect; plus the combined
 robot-ready target (pitch noise 5 mrad, gyro noise 0.02 rad/s, 1024-count encoders).
+
+``--controller module:object`` (repeatable; ``experiments/_controllers.py``) adds a user law (a
+:class:`twipjax.control.interface.Controller` at its default parameters) under its ``name``: one
+curve per channel (its own measurement processing; no pitch-differenced twin), on the same
+examples, in a program of its own per profile beside the paper's laws (whose results do not
+change). Its name must differ from the paper's laws' and the tuned one's, and contain no ``/``.
+tolerance.json lists it in ``controllers`` and records its spec and parameters in
+``user_controllers``; the resume key of ``partial.json`` includes them.
 
 The same example indices (common random numbers) serve every level and controller. One compile
 per profile; the sensors are a traced argument. Each finished (profile, channel, level) is kept in
@@ -27,6 +35,7 @@ For both cores of a CPU, run with ``XLA_FLAGS=--xla_force_host_platform_device_c
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 import time
 from pathlib import Path
@@ -36,6 +45,7 @@ import numpy as np
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).parent))
+import _controllers as user_laws  # noqa: E402
 from _common import f32, load_robot, provenance  # noqa: E402
 
 from twipjax.control.controller import (  # noqa: E402
@@ -45,6 +55,7 @@ from twipjax.control.controller import (  # noqa: E402
     params_from_frozen,  # noqa: E402
 )
 from twipjax.control.frozen import FrozenController  # noqa: E402
+from twipjax.control.interface import stack_params  # noqa: E402
 from twipjax.dynamics.params import robot_to_dict  # noqa: E402
 from twipjax.jsonio import (  # noqa: E402
     atomic_write_json,
@@ -72,7 +83,9 @@ def parse_args(argv):
     ap.add_argument("--duration", type=float, default=None, help="s (default 8, quick 4)")
     ap.add_argument("--robot", default=None)
     ap.add_argument("--no-figures", action="store_true")
+    user_laws.add_argument(ap, "one more curve per channel under its name (repeatable)")
     args = ap.parse_args(argv)
+    user_laws.check_syntax(args.controller)
     if args.trials is None:
         args.trials = 8 if args.quick else 64
     if args.duration is None:
@@ -102,20 +115,27 @@ def levels_of(quick):
 
 
 
-def configuration_digest(args, ctrls, robot, chans) -> str:
+def configuration_digest(args, ctrls, robot, chans, users=()) -> str:
     """SHA-256 of everything a finished cell depends on (the resume key of ``partial.json``)."""
     leaves = {n: [np.asarray(x).tolist() for x in jax.tree_util.tree_leaves(c)]
               for n, c in ctrls.items()}
-    return checksum({"seed": args.seed, "trials": args.trials, "duration": args.duration,
-                     "levels": {n: [float(v) for v in lv] for n, lv in chans.items()},
-                     "robot": robot_to_dict(robot), "controllers": leaves})
+    doc = {"seed": args.seed, "trials": args.trials, "duration": args.duration,
+           "levels": {n: [float(v) for v in lv] for n, lv in chans.items()},
+           "robot": robot_to_dict(robot), "controllers": leaves}
+    if users:  # only then: a run without --controller keeps its resume key
+        doc["user_controllers"] = user_laws.describe(users)
+    return checksum(doc)
 
 
-def run_all(args, ctrls, robot, out):
-    names = list(ctrls)
-    stacked = f32(stack([ctrls[n] for n in names]))
+def run_all(args, ctrls, robot, out, users=()):
+    """Every (profile, channel, level) cell: ``(names, cells, chans)``; the paper's laws
+    (``ctrls``) in one vmap, each user law (``users``, ``[(spec, Controller)]``) in its own."""
+    paper_names = list(ctrls)
+    names = paper_names + [c.name for _, c in users]
+    groups = [f32(stack([ctrls[n] for n in paper_names]))]
+    groups += [f32(stack_params(c, [c.params])) for _, c in users]
     chans = levels_of(args.quick)
-    digest = configuration_digest(args, ctrls, robot, chans)
+    digest = configuration_digest(args, ctrls, robot, chans, users)
     partial_path = out / "partial.json"
     done = {}
     if partial_path.exists():
@@ -134,10 +154,10 @@ def run_all(args, ctrls, robot, out):
     lanes = 32 * len(devices)
     padded = int(np.ceil(args.trials / lanes) * lanes)
     idx = jax.device_put(np.arange(padded, dtype=np.int32), sharding)
-    runs = {p: jax.jit(lambda i, s, p=p: mc.run_chunk(i, args.seed, st.paper_ice(p), robot, stacked,
-                                                      "longitudinal", p, args.duration,
-                                                      sensors=s)[1])
-            for p in PROFILES}
+    runs = {(p, g): jax.jit(lambda i, s, p=p, stacked=stacked: mc.run_chunk(
+                i, args.seed, st.paper_ice(p), robot, stacked, "longitudinal", p, args.duration,
+                sensors=s)[1])
+            for p in PROFILES for g, stacked in enumerate(groups)}
     bar = tqdm(total=len(work), initial=sum(_key(*w) in done for w in work), desc="tolerance",
                unit="level")
     for profile, channel, level in work:
@@ -149,8 +169,10 @@ def run_all(args, ctrls, robot, out):
                 gyro_noise=st.TARGET["gyro_noise"], counts_per_rev=st.TARGET["counts_per_rev"])
         else:
             sensors = st.channel_sensors(channel, level)
-        o = jax.block_until_ready(runs[profile](idx, f32(sensors)))
-        ok = ~(np.asarray(o.fell) | np.asarray(o.diverged))[: args.trials]
+        outs = [jax.block_until_ready(runs[profile, g](idx, f32(sensors)))
+                for g in range(len(groups))]
+        ok = np.concatenate([~(np.asarray(o.fell) | np.asarray(o.diverged))[: args.trials]
+                             for o in outs], axis=1)
         done[key] = {"profile": profile, "channel": channel, "level": level,
                      "survived": ok.sum(axis=0).astype(int).tolist(), "trials": args.trials}
         atomic_write_json(partial_path, {"schema": SCHEMA + ".partial", "version": 2,
@@ -199,7 +221,9 @@ def summarize(names, cells, chans, trials):
 
 def cliff_table(names, cliffs):
     bases = [n for n in names if "/" not in n]
-    head = "| channel (unit) | " + " | ".join(f"{b} (gyro / pitch diff.)" for b in bases) + " |"
+    head = "| channel (unit) | " + " | ".join(
+        f"{b} (gyro / pitch diff.)" if b + SOURCES["pitch_difference"] in names else b
+        for b in bases) + " |"
     rows = [head, "|" + "---|" * (len(bases) + 1)]
 
     for channel, per in cliffs.items():
@@ -212,7 +236,8 @@ def cliff_table(names, cliffs):
             return "falls at the mildest level" if entry["first_failing_level"] == mildest \
                 else f"{v:.3g}"
 
-        cells = [f"{fmt(per[b])} / {fmt(per[b + SOURCES['pitch_difference']])}" for b in bases]
+        cells = [f"{fmt(per[b])} / {fmt(per[b + SOURCES['pitch_difference']])}"
+                 if b + SOURCES["pitch_difference"] in per else fmt(per[b]) for b in bases]
         rows.append(f"| {channel} ({st.CHANNELS[channel].unit}) | " + " | ".join(cells) + " |")
     return "\n".join(rows) + "\n"
 
@@ -227,7 +252,8 @@ def plot(path, names, curves):
     cols = 3
     rows = int(np.ceil(len(chans) / cols))
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
-    colors = dict(zip([n for n in names if "/" not in n], plt.rcParams["axes.prop_cycle"].by_key()["color"]))
+    colors = dict(zip([n for n in names if "/" not in n],
+                      itertools.cycle(plt.rcParams["axes.prop_cycle"].by_key()["color"])))
     for ax, channel in zip(axes.flat, chans):
         for name in names:
             base = name.split("/")[0]
@@ -259,17 +285,20 @@ def main(argv=None):
     args = parse_args(argv)
     robot = load_robot(args.robot)
     ctrls, tuned_path = controllers(robot, args.tuned)
+    reserved = set(ctrls) | {n.split("/")[0] for n in ctrls} | {"pid", "mtte", "proposed", "tuned"}
+    users = user_laws.load(args.controller, reserved=reserved, allow_slash=False)
     out = args.out
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    names, cells, chans = run_all(args, ctrls, robot, out)
+    names, cells, chans = run_all(args, ctrls, robot, out, users)
     curves, cliffs, target = summarize(names, cells, chans, args.trials)
     table = cliff_table(names, cliffs)
     doc = {"schema": SCHEMA, "version": 1, "controllers": names, "trials_per_profile": args.trials,
            "profiles": list(PROFILES), "duration_s": args.duration, "seed": args.seed,
            "quick": args.quick, "tuned_file": tuned_path, "curves": curves, "cliffs": cliffs,
            "target": {"sensors": st.TARGET, "survival": target}, "wall_time_s": time.time() - t0,
-           "modes": {n: int(ctrls[n].mode) for n in names}, "mode_names": MODES,
+           "modes": {n: int(ctrls[n].mode) for n in names if n in ctrls}, "mode_names": MODES,
+           **({"user_controllers": user_laws.describe(users)} if users else {}),
            "provenance": provenance()}
     atomic_write_json(out / "tolerance.json", doc)
     atomic_write_text(out / "cliffs.md", table)

@@ -2,6 +2,8 @@
 
     python experiments/tune.py --out DIR [--steps K] [--batch B] [--robot robot.json]
         [--init paper] [--seed S] [--resume] [--quick] [--plant longitudinal|full]
+    python experiments/tune.py --controller module:object --out DIR [--steps K] [--batch B]
+        [--seed S] [--lr LR] [--resume] [--checkpoint-every K] [--quick] [--plant ...]
 
 Trains on the smooth relaxation (limiter temperature annealed 0.1 -> 0.01, smooth friction) over
 batches of Monte-Carlo surfaces with optax Adam and global-norm clipping, checkpointing atomically
@@ -16,6 +18,24 @@ runs a CMA-ES baseline with the same simulation budget, and draws the figures.
 (``tuning.FULL_FIELDS``): half the training examples have their ice under one wheel and every
 reference gets a yaw-rate step U(−1, 1) rad/s at its t_step; the held-out surfaces all have the
 ice under one wheel, and the tuned law is also evaluated with the paper's yaw gains.
+
+``--controller module:object`` (``experiments/_controllers.py``) tunes any
+:class:`twipjax.control.interface.Controller` instead (:func:`tune_controller`): the same recipe
+(Adam with global-norm clipping, the temperature anneal 0.1 -> 0.01 and the smooth-friction
+schedule, batch, horizon curriculum, the same checkpoints and ``--resume``) moving the law's
+unconstrained coordinates ``u = controller.unconstrain(controller.params)``, flattened with
+``jax.flatten_util.ravel_pytree`` for the optimiser state and the checkpoint; the loss is
+:func:`twipjax.optimize.tuning.batch_loss` with the law as ``base``. Then the exact loss
+(temperature 0, exact friction) and the survival of the law at its initial parameters, the
+tuned law, the CMA-ES baseline's best (same budget, on the flattened ``u``) and the paper's
+proposed law on held-out surfaces (seed + 1000); ``DIR/summary.json`` (``schema``
+``twipjax.tune_controller``: the tuned parameters as nested lists, provenance),
+``DIR/loss_history.png``, and ``DIR/frozen_controller.json`` when
+``twipjax.control.frozen.config_from_controller`` exists and accepts the law (else summary.json's
+``frozen`` is null and ``frozen_reason`` says why). ``--robot`` is the plants' nominal robot and
+the paper law's model; the user law keeps its own parameters (its model among them, if it has
+one). ``--init``, ``--estimator-gradients`` and ``--check`` belong to the paper path; the
+gradient check, the landscape, the MJX check and the scenario figure are the paper path's only.
 """
 
 from __future__ import annotations
@@ -35,6 +55,7 @@ import optax
 from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).parent))
+import _controllers as user_laws  # noqa: E402
 from _common import f32, git_commit, load_robot, provenance  # noqa: E402
 from _results import COMMITTED, add_check_argument, check  # noqa: E402
 
@@ -75,7 +96,16 @@ def parse(argv):
     ap.add_argument("--quick", action="store_true", help="a tiny run for tests")
     ap.add_argument("--stop-after", type=int, default=None, help=argparse.SUPPRESS)
     add_check_argument(ap, COMMITTED / "tune" / "summary.json")
+    user_laws.add_argument(ap, "tune it instead of the paper's law (the generic path, module "
+                               "docstring)")
     args = ap.parse_args(argv)
+    if len(args.controller) > 1:
+        raise SystemExit(f"--controller: tune.py tunes one controller at a time, got "
+                         f"{len(args.controller)}")
+    user_laws.check_syntax(args.controller)
+    if args.controller and args.check is not None:
+        raise SystemExit("--check compares the paper path's committed result; it does not apply "
+                         "with --controller")
     if args.check == COMMITTED / "tune" / "summary.json" and args.plant == "full":
         args.check = COMMITTED / "tune_full" / "summary.json"  # --plant full's committed run
     args.steps = args.steps or (6 if args.quick else 150)
@@ -99,6 +129,8 @@ def schedules(k, total, horizon_steps, quick):
 def main(argv=None):
     args = parse(argv)
     jax.config.update("jax_enable_x64", False)
+    if args.controller:
+        return tune_controller(args)
     robot = load_robot(args.robot)
     quick = args.quick
     steps_sim = 1500 if quick else 6000  # compiled horizon, periods
@@ -350,7 +382,283 @@ def main(argv=None):
         check(args.out / "summary.json", args.check)
 
 
-def plots(out, summary, exact_loss, u, quick, seed, n_examples):
+GENERIC_SCHEMA = "twipjax.tune_controller"
+HELD_OUT_NAMES = ("initial", "tuned", "cma_es_best", "paper_proposed")
+"""The generic path's held-out entries: the law at its initial and tuned parameters, at CMA-ES's
+best parameters, and the paper's proposed law."""
+
+
+def unravel_numpy(v, template):
+    """The inverse of ``ravel_pytree(template)`` as numpy float64 leaves (``ravel_pytree``'s leaf
+    order, each leaf row-major), so that the untuned digits of a law stay float64 without x64."""
+    leaves, treedef = jax.tree.flatten(template)
+    v = np.asarray(v, dtype=float)
+    out, i = [], 0
+    for leaf in leaves:
+        n = int(np.size(leaf))
+        out.append(v[i:i + n].reshape(np.shape(leaf)))
+        i += n
+    if i != v.size:
+        raise ValueError(f"unravel_numpy: {v.size} values for {i} coordinates")
+    return jax.tree.unflatten(treedef, out)
+
+
+def freeze_controller(path, controller, provenance_doc):
+    """Write ``controller`` frozen by ``twipjax.control.frozen.config_from_controller`` (when the
+    helper exists and accepts it) atomically to ``path``; returns ``(path or None, reason or
+    None)``. A document that does not load back is removed and reported."""
+    import inspect
+
+    from twipjax.control import frozen as frozen_module
+
+    Path(path).unlink(missing_ok=True)  # never leave an earlier run's file beside this summary
+    make = getattr(frozen_module, "config_from_controller", None)
+    if make is None:
+        return None, "twipjax.control.frozen has no config_from_controller in this checkout"
+    try:
+        try:
+            takes_provenance = "provenance" in inspect.signature(make).parameters
+        except (TypeError, ValueError):
+            takes_provenance = False
+        config = (make(controller, provenance=provenance_doc) if takes_provenance
+                  else make(controller))
+        if isinstance(config, FrozenController):
+            config = config.config
+        doc = config.to_dict() if hasattr(config, "to_dict") else config
+    except (ValueError, TypeError, NotImplementedError, KeyError, AttributeError) as e:
+        return None, (f"config_from_controller refused {controller.name!r}: "
+                      f"{type(e).__name__}: {e}")
+    if not isinstance(doc, dict):
+        return None, f"config_from_controller returned a {type(config).__name__}, not a document"
+    atomic_write_json(path, doc)
+    try:
+        FrozenController.load(path)
+    except (ValueError, TypeError, KeyError) as e:
+        Path(path).unlink()
+        return None, f"the frozen document does not load back ({type(e).__name__}: {e})"
+    return str(path), None
+
+
+def tune_controller(args):
+    """The generic path (module docstring): tune any Controller's unconstrained coordinates."""
+    from jax.flatten_util import ravel_pytree
+
+    from twipjax.control.controller import paper_law
+    from twipjax.control.interface import stack_params
+
+    ((spec, loaded),) = user_laws.load(args.controller)
+    robot = load_robot(args.robot)
+    quick = args.quick
+    duration = (1500 if quick else 6000) * DT  # s, the paper path's compiled horizon
+    law = f32(loaded)
+    law_dt = float(law.dt)
+    steps_law = int(round(duration / law_dt))  # the same horizon in the law's own periods
+    dist = mc.Distributions()
+    full_plant = args.plant == "full"
+    yaw_range = FULL_YAW_RATE_REF if full_plant else (0.0, 0.0)
+    if full_plant:
+        dist = dist._replace(one_wheel_prob=mc.FULL_PLANT_ONE_WHEEL_PROB)
+    try:
+        u_tree = f32(law.unconstrain(law.params))
+    except Exception as e:  # noqa: BLE001 - the user's function: one line, before any jit
+        raise SystemExit(f"--controller {spec}: unconstrain(params) failed ({type(e).__name__}: "
+                         f"{e})") from None
+    leaves = jax.tree.leaves(u_tree)
+    if not leaves or any(np.asarray(x).dtype.kind != "f" for x in leaves):
+        raise SystemExit(f"--controller {spec}: unconstrain(params) must give floating-point "
+                         "arrays to tune (at least one)")
+    u0, unravel = ravel_pytree(u_tree)
+    u0 = jnp.asarray(u0, jnp.float32)
+    if u0.size == 0:
+        raise SystemExit(f"--controller {spec}: unconstrain(params) has no coordinates to tune")
+    optimizer = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(args.lr))
+    config = {"controller": spec, "controller_name": law.name, "controller_dt": law_dt,
+              "controller_params": user_laws.params_json(loaded.params),
+              "tuned_coordinates": int(u0.size), "steps": args.steps, "batch": args.batch,
+              "seed": args.seed, "lr": args.lr, "quick": quick, "horizon_s": duration,
+              "horizon_periods": steps_law, "robot": robot._asdict(),
+              "weights": tu.LossWeights()._asdict(), "distributions": dist._asdict(),
+              "plant": args.plant, "yaw_rate_ref": list(yaw_range)}
+    digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16]
+    args.out.mkdir(parents=True, exist_ok=True)
+    ckpt_path = args.out / "checkpoint.json"
+
+    def flat_value_and_grad(v, idx, horizon, temperature, friction_t, seed):
+        loss, grads, dropped = tu.batch_value_and_grad(
+            unravel(v), idx, law, seed, dist, robot, steps_law, horizon, temperature, friction_t,
+            plant=args.plant, yaw_rate_ref=yaw_range)
+        return loss, ravel_pytree(grads)[0], dropped
+
+    def make_exact(d, controller, steps, to_u):
+        """The exact loss (temperature 0, exact friction) of ``controller`` at ``to_u(v)``."""
+        return jax.jit(lambda v, idx, seed: tu.batch_loss(
+            to_u(v), idx, controller, seed, d, robot, steps, steps, 0.0, 0.0,
+            plant=args.plant, yaw_rate_ref=yaw_range))
+
+    value_and_grad = jax.jit(flat_value_and_grad)
+    exact_loss = make_exact(dist, law, steps_law, unravel)
+
+    u, opt_state, start, history = u0, optimizer.init(u0), 0, []
+    if args.resume and ckpt_path.exists():
+        try:
+            ck = verify_checksum(read_json(ckpt_path), str(ckpt_path))
+        except ValueError as e:  # truncated, edited or damaged: refuse, never resume from it
+            raise SystemExit(f"{e}. Delete it to start the run over (or restore a copy).") from None
+        if ck.get("schema") != CHECKPOINT_SCHEMA or ck.get("config_hash") != digest:
+            raise SystemExit(f"{ckpt_path}: not a checkpoint of this configuration")
+        u = jnp.asarray(ck["params"], jnp.float32)
+        leaves, treedef = jax.tree.flatten(opt_state)
+        opt_state = jax.tree.unflatten(treedef, [jnp.asarray(v, dtype=leaf.dtype).reshape(leaf.shape)
+                                                 for v, leaf in zip(ck["opt_state"], leaves)])
+        start, history = ck["step"], ck["history"]
+        print(f"resumed at step {start}")
+        if args.stop_after is not None and start >= args.stop_after:
+            print(f"stopped after step {start}; run again with --resume")
+            return
+
+    def save_checkpoint(step):
+        atomic_write_json(ckpt_path, with_checksum({
+            "schema": CHECKPOINT_SCHEMA, "version": 1, "config_hash": digest, "step": step,
+            "params": np.asarray(u).tolist(),
+            "opt_state": [np.asarray(x).ravel().tolist() for x in jax.tree.leaves(opt_state)],
+            "history": history}))
+
+    env_per_step = args.batch * steps_law
+    t_train = time.time()
+    bar = tqdm(range(start, args.steps), initial=start, total=args.steps, desc=f"tune {law.name}",
+               unit="step")
+    for k in bar:
+        # the paper path's schedules in 1 ms periods, the horizon then in the law's own periods
+        temperature, friction_t, horizon_ms = schedules(k, args.steps, round(duration / DT), quick)
+        horizon = int(round(horizon_ms * DT / law_dt))
+        offset = 0 if quick else k * args.batch  # quick: one fixed batch (a deterministic descent)
+        idx = jnp.arange(offset, offset + args.batch)
+        loss, grads, dropped = value_and_grad(u, idx, horizon, temperature, friction_t, args.seed)
+        dropped = int(dropped)
+        u, opt_state, skipped = tu.safe_update(optimizer, loss, grads, opt_state, u)
+        finite = not skipped
+        history.append({"step": k, "loss": float(loss) if finite else None, "skipped": not finite,
+                        "dropped_examples": dropped, "temperature": temperature,
+                        "horizon_s": horizon * law_dt, "env_steps": (k + 1) * env_per_step,
+                        "distance_from_initial": float(jnp.linalg.norm(u - u0))})
+        if not finite:
+            tqdm.write(f"step {k}: non-finite loss or gradient; update skipped")
+        elif dropped:
+            tqdm.write(f"step {k}: {dropped} of {args.batch} examples had a non-finite gradient "
+                       "and were left out of the mean")
+        bar.set_postfix(loss=f"{float(loss):.4g}")
+        if (k + 1) % args.checkpoint_every == 0 or k + 1 == args.steps:
+            save_checkpoint(k + 1)
+        if args.stop_after is not None and k + 1 >= args.stop_after:
+            save_checkpoint(k + 1)
+            print(f"stopped after step {k + 1}; run again with --resume")
+            return
+    bar.close()
+    train_time = time.time() - t_train
+
+    # CMA-ES baseline with the same simulation budget, on the flattened u ------------------------
+    import cma
+
+    budget = args.steps * env_per_step
+    es = cma.CMAEvolutionStrategy(np.asarray(u0, float), 0.2,
+                                  {"popsize": 6 if not quick else 4, "seed": args.seed + 1,
+                                   "verbose": -9})
+    cma_history, used, gen = [], 0, 0
+    while used < budget:
+        xs = es.ask()
+        idx = jnp.arange(gen * args.batch, (gen + 1) * args.batch) if not quick else \
+            jnp.arange(args.batch)
+        fs = [float(exact_loss(jnp.asarray(x, jnp.float32), idx, args.seed)) for x in xs]
+        fs = [f if math.isfinite(f) else 1e6 for f in fs]
+        es.tell(xs, fs)
+        used += len(xs) * env_per_step
+        gen += 1
+        cma_history.append({"env_steps": used, "best_loss": float(min(fs)),
+                            "mean_loss": float(np.mean(fs))})
+    cma_best = jnp.asarray(es.result.xbest, jnp.float32)
+
+    def law_at(v):
+        """The loaded law (float64 where it was) with the coordinates ``v``."""
+        params = loaded.constrain(unravel_numpy(np.asarray(v), u_tree), loaded.params)
+        return loaded.replace(params=jax.tree.map(np.asarray, params))
+
+    tuned, best = law_at(u), law_at(cma_best)
+
+    # Held-out surfaces (seed + 1000): the exact loss and the survival --------------------------------
+    held_seed = args.seed + 1000
+    held_dist = dist._replace(one_wheel_prob=1.0) if full_plant else dist
+    paper = f32(paper_controller("proposed", model=robot))
+    steps_paper = int(round(duration / float(paper.dt)))
+    held_exact = exact_loss if held_dist == dist else make_exact(held_dist, law, steps_law,
+                                                                   unravel)
+    paper_exact = make_exact(held_dist, paper_law(paper, validate=False), steps_paper,
+                             lambda v: v)
+    n_loss = args.batch if quick else args.batch * max(1, -(-64 // args.batch))
+    loss_batches = [jnp.arange(a, a + args.batch) for a in range(0, n_loss, args.batch)]
+
+    def held_loss(fn, v):
+        return float(np.mean([float(fn(v, b, held_seed)) for b in loss_batches]))
+
+    held_out_loss = {"initial": held_loss(held_exact, u0), "tuned": held_loss(held_exact, u),
+                     "cma_es_best": held_loss(held_exact, cma_best),
+                     "paper_proposed": held_loss(paper_exact, paper)}
+    n_eval = 64 if quick else 1000
+    group = f32(stack_params(law, [law.params, tuned.params, best.params]))  # one law, one vmap
+    runs = [jax.jit(lambda idx, c=c: mc.run_chunk(idx, held_seed, held_dist, robot, c, args.plant,
+                                                  duration=duration)[1])
+            for c in (group, stack([paper]))]
+    outcomes = {}
+    for a in range(0, n_eval, 512):
+        idx = jnp.arange(a, min(a + 512, n_eval))
+        parts = [run(idx) for run in runs]
+        for k2 in parts[0]._fields:
+            outcomes.setdefault(k2, []).append(
+                np.concatenate([np.asarray(getattr(o, k2)) for o in parts], axis=1))
+    outcomes = {k2: np.concatenate(v) for k2, v in outcomes.items()}
+    held_out = mc.summarize(outcomes, list(HELD_OUT_NAMES))
+
+    first_batch = jnp.arange(0, args.batch)  # the examples of step 0 (in quick mode: every step)
+    first_batch_losses = {"initial": float(exact_loss(u0, first_batch, args.seed)),
+                          "tuned": float(exact_loss(u, first_batch, args.seed)),
+                          "cma_es_best": float(exact_loss(cma_best, first_batch, args.seed))}
+
+    final_loss = next((h["loss"] for h in reversed(history) if h["loss"] is not None), None)
+    frozen_path, frozen_reason = freeze_controller(
+        args.out / "frozen_controller.json", tuned,
+        {"source": f"experiments/tune.py --controller {spec} ({args.steps} steps, batch "
+                   f"{args.batch})", "loss": final_loss, "seed": args.seed,
+         "git_commit": git_commit()})
+    summary = {
+        "schema": GENERIC_SCHEMA, "version": 1, "config": config, "config_hash": digest,
+        "controller": {"spec": spec, "name": law.name, "dt": law_dt},
+        "training_wall_time_s": train_time, "history": history, "cma_es_history": cma_history,
+        "skipped_steps": sum(bool(h["skipped"]) for h in history),
+        "dropped_examples": sum(h.get("dropped_examples", 0) for h in history),
+        "initial_params": config["controller_params"],
+        "tuned_params": user_laws.params_json(tuned.params),
+        "cma_es_best_params": user_laws.params_json(best.params),
+        "tuned_u": np.asarray(u).tolist(),
+        "held_out_distribution": {"plant": args.plant, "one_wheel_prob": held_dist.one_wheel_prob,
+                                  "seed": held_seed, "samples": n_eval, "loss_examples": n_loss},
+        "held_out": held_out, "held_out_exact_loss": held_out_loss,
+        "first_batch_exact_loss": first_batch_losses,
+        "frozen": frozen_path, "frozen_reason": frozen_reason,
+        "provenance": provenance(),
+    }
+    atomic_write_json(args.out / "summary.json", summary)
+    plot_loss_history(args.out, summary, f"{law.name}: gradient (smooth loss)")
+    for name in HELD_OUT_NAMES:
+        h = held_out[name]
+        print(f"held-out {name:15s} survival {h['survival_rate']:.3f} {h['survival_wilson95']}  "
+              f"exact loss {held_out_loss[name]:.5g}")
+    print(f"exact loss on the first training batch: {first_batch_losses}")
+    print("frozen: " + (frozen_path or f"none ({frozen_reason})"))
+    print(f"wrote {args.out}/summary.json and loss_history.png")
+
+
+def plot_loss_history(out, summary, label="gradient (smooth loss)"):
+    """``DIR/loss_history.png``: the training loss per step, and against the simulation budget
+    beside CMA-ES's best exact loss."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -358,7 +666,7 @@ def plots(out, summary, exact_loss, u, quick, seed, n_examples):
 
     hist = summary["history"]
     fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
-    ax[0].plot([h["step"] for h in hist], [h["loss"] for h in hist], label="gradient (smooth loss)")
+    ax[0].plot([h["step"] for h in hist], [h["loss"] for h in hist], label=label)
     ax[0].set(xlabel="optimiser step", ylabel="batch loss", title="Loss history")
     ax[1].plot([h["env_steps"] for h in hist], [h["loss"] for h in hist], label="gradient (smooth)")
     ch = summary["cma_es_history"]
@@ -371,6 +679,15 @@ def plots(out, summary, exact_loss, u, quick, seed, n_examples):
     fig.tight_layout()
     fig.savefig(out / "loss_history.png", dpi=110)
     plt.close(fig)
+
+
+def plots(out, summary, exact_loss, u, quick, seed, n_examples):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    plot_loss_history(out, summary)
 
     n = 3 if quick else 7
     etas = np.geomspace(0.03, 0.5, n)
