@@ -287,6 +287,11 @@ def test_lqr_validation():
     back = LQR_TRACTION.constrain(u, LQR_TRACTION.params)
     assert float(back.slip_threshold) == pytest.approx(0.1)
     assert float(back.slip_width) == pytest.approx(0.2)
+    np.testing.assert_allclose(np.asarray(back.gains), LQR_TRACTION.params.gains, rtol=1e-12)
+    moved = LQR_TRACTION.constrain(u._replace(log_neg_gains=u.log_neg_gains + 1.0),
+                                   LQR_TRACTION.params)
+    np.testing.assert_allclose(np.asarray(moved.gains), np.e * LQR_TRACTION.params.gains,
+                               rtol=1e-12)
 
 
 # -- the residual example -------------------------------------------------------------------

@@ -177,22 +177,24 @@ def lqr_step(state: LQRState, measurement: Measurement, reference: Reference, pa
 
 
 class LQRTunable(NamedTuple):
-    """The tuned coordinates: the LQR gains and log λ*, log w (the rest stays the design's)."""
+    """The tuned coordinates: log(−K) (every gain stays negative, the sign pattern eq. (3) needs
+    for stability) and log λ*, log w; the rest stays the design's."""
 
-    gains: Any  # (4,)
+    log_neg_gains: Any  # (4,)
     log_slip_threshold: Any  # ()
     log_slip_width: Any  # ()
 
 
 def lqr_constrain(u: LQRTunable, params: LQRParams) -> LQRParams:
-    """``params`` with the gains and the traction thresholds of ``u`` (λ*, w = exp(·) > 0)."""
-    return params._replace(gains=u.gains, slip_threshold=jnp.exp(u.log_slip_threshold),
+    """``params`` with the gains ``K = −exp(u.log_neg_gains)`` and the traction thresholds of
+    ``u`` (λ*, w = exp(·) > 0)."""
+    return params._replace(gains=-jnp.exp(u.log_neg_gains), slip_threshold=jnp.exp(u.log_slip_threshold),
                            slip_width=jnp.exp(u.log_slip_width))
 
 
 def lqr_unconstrain(params: LQRParams) -> LQRTunable:
     """The inverse of :func:`lqr_constrain`."""
-    return LQRTunable(gains=jnp.asarray(params.gains),
+    return LQRTunable(log_neg_gains=jnp.log(-jnp.asarray(params.gains)),
                       log_slip_threshold=jnp.log(jnp.asarray(params.slip_threshold)),
                       log_slip_width=jnp.log(jnp.asarray(params.slip_width)))
 
