@@ -92,6 +92,7 @@ LONGEST_FILES_FIRST = (
     "test_worst_case_script.py", "test_full_closed_form.py", "test_adaptive_threshold_script.py",
     "test_realistic_studies.py", "test_c_float.py", "test_hostile_inputs.py",
     "test_monte_carlo_script.py", "test_robot_sensing.py", "test_docs.py",
+    "test_controller_cli.py", "test_interface.py",
 )
 
 
