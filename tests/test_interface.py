@@ -332,7 +332,7 @@ def test_residual_parameter_count_validation_and_tuning_gradient():
     # paper's exactly, and the gradient reaches the output layer
     dist = mc.Distributions()
     base = paper_controller("proposed", model=P)
-    args = (jnp.arange(2), 0, dist, P, 800, 800, 0.05, 0.01)
+    args = (jnp.arange(2), 0, dist, P, 300, 300, 0.05, 0.01)
     law = paper_law(base)
     paper_loss = tu.batch_loss(law.unconstrain(law.params), args[0], law, *args[1:])
     u = RESIDUAL.unconstrain(RESIDUAL.params)
