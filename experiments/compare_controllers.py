@@ -124,8 +124,8 @@ def collect(results: Path) -> dict:
         return {"status": "measured", "file": path, "command": command, **pick(doc)}
 
     def mc_pick(doc):
-        return {"survival": {n: s["survival"] for n, s in doc["controllers"].items()},
-                "survival_ci95": {n: s.get("survival_ci95") for n, s in doc["controllers"].items()},
+        return {"survival": {n: s["survival_rate"] for n, s in doc["controllers"].items()},
+                "survival_ci95": {n: s["survival_wilson95"] for n, s in doc["controllers"].items()},
                 "samples": doc.get("samples"),
                 "provenance": doc.get("provenance")}
 
@@ -133,7 +133,13 @@ def collect(results: Path) -> dict:
         return {"cliffs": doc.get("cliffs"), "provenance": doc.get("provenance")}
 
     def tune_pick(doc):
-        return {"held_out": doc.get("held_out"), "provenance": doc.get("provenance")}
+        held, loss = doc["held_out"], doc["held_out_exact_loss"]
+        return {"held_out": {k: {"loss": loss[k], "survival": held[k]["survival_rate"],
+                                 "survival_ci95": held[k]["survival_wilson95"]} for k in loss},
+                "held_out_samples": doc["held_out_distribution"]["samples"],
+                "steps": doc["config"].get("steps"), "batch": doc["config"].get("batch"),
+                "training_wall_time_s": doc.get("training_wall_time_s"),
+                "provenance": doc.get("provenance")}
 
     out = {"monte_carlo_paper_ice": {p: entry(*c, mc_pick)
                                      for p, c in COMMANDS["monte_carlo_paper_ice"].items()},

@@ -556,17 +556,19 @@ def render_controller_comparison(_: str = "") -> str:
             lines.append(f"| {n} | " + " | ".join(cells) + " |")
     else:
         lines += ["", f"Sensor-tolerance cliffs: not run (`{tol['command']}`)."]
-    lines += ["", "Tuning runs (exact held-out loss; lower is better):", "",
-              "| controller | initial | tuned | paper's proposed | survival tuned | command |",
-              "|---|---|---|---|---|---|"]
+    lines += ["", "Tuning runs: exact loss and survival on held-out surfaces (lower loss is "
+              "better); the CMA-ES baseline had the same simulation budget:", "",
+              "| law | steps × batch | initial | tuned | CMA-ES best | paper's proposed | "
+              "held-out surfaces |", "|---|---|---|---|---|---|---|"]
     for n, entry in studies["tuning"].items():
-        if entry["status"] != "measured" or not entry.get("held_out"):
-            lines.append(f"| {n} | not run | | | | `{entry['command']}` |")
+        if entry["status"] != "measured":
+            lines.append(f"| {n} | not run (`{entry['command']}`) | | | | | |")
             continue
         h = entry["held_out"]
-        lines.append(f"| {n} | {h['initial']['loss']:.5f} | {h['tuned']['loss']:.5f} | "
-                     f"{h['paper']['loss']:.5f} | {h['tuned']['survival']:.3f} | "
-                     f"`{entry['command']}` |")
+        cells = [f"{h[k]['loss']:.5f} ({h[k]['survival']:.3f})"
+                 for k in ("initial", "tuned", "cma_es_best", "paper_proposed")]
+        lines.append(f"| {n} | {entry['steps']} × {entry['batch']} | " + " | ".join(cells)
+                     + f" | {entry['held_out_samples']} |")
     return "\n".join(lines)
 
 
