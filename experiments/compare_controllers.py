@@ -59,7 +59,8 @@ COMMANDS = {
             f"{LAWS}")
         for p in ("acceleration", "deceleration")},
     "sensor_tolerance": ("sensor_tolerance_controllers/tolerance.json",
-                         "python experiments/sensor_tolerance.py "
+                         "XLA_FLAGS=--xla_force_host_platform_device_count=2 "
+                         "python experiments/sensor_tolerance.py --trials 16 "
                          f"--out experiments/results/sensor_tolerance_controllers {LAWS}"),
     "tuning": {
         "lqr_traction": ("tune_lqr/summary.json",

@@ -394,3 +394,26 @@ def test_lqr_params_design_at_the_given_robot_and_defaults():
         validate_lqr(q._replace(encoder_period=-1.0))
     with pytest.raises(ValueError, match=r"'dt': must be a scalar > 0"):
         validate_lqr(q._replace(dt=np.array([1e-3, 1e-3])))
+
+
+def test_the_adversary_attacks_a_user_law():
+    """The adversary's smooth fall objective runs any Controller: for the LQR + traction law on
+    the acceleration ice its gradient matches a central difference, and the exact summary of
+    the patch is upright."""
+    from twipjax.optimize import adversary as adv
+
+    box = adv.SurfaceBox(mu_k=(0.05, 0.6))
+    z = adv.from_params(adv.SurfaceParams(jnp.asarray(1.0), jnp.asarray(3.0),
+                                          jnp.asarray(0.13)), box)
+    objective = jax.jit(lambda z: adv.fall_objective(z, box, "acceleration", LQR_TRACTION, P,
+                                                     4500))
+    value, grad = jax.jit(jax.value_and_grad(
+        lambda z: adv.fall_objective(z, box, "acceleration", LQR_TRACTION, P, 4500)))(z)
+    assert np.all(np.isfinite(np.asarray(grad))) and float(value) > 0
+    eps = 1e-3
+    fd = (float(objective(z.at[2].add(eps))) - float(objective(z.at[2].add(-eps)))) / (2 * eps)
+    assert float(grad[2]) == pytest.approx(fd, rel=0.05), (grad, fd)  # z[2]: μ_k's logit
+    p = adv.to_params(z, box)
+    summary = adv.exact_summary(p, box, "acceleration", LQR_TRACTION, P, 4500)
+    assert not bool(summary.fell)
+    assert 0 < float(np.degrees(summary.max_abs_pitch)) < 50

@@ -23,7 +23,12 @@ feature               signal                                                 uni
 ``tau``               τ, the paper law's total torque                         N·m
 ====================  =====================================================  ===========
 
-``W₂`` and ``b₂`` start at zero, so the law starts as the paper's, exactly; ``W₁`` and ``b₁``
+``W₂`` and ``b₂`` start at zero, so the law starts as the paper's: bit for bit through
+:func:`twipjax.sim.simulate` (tested in float64; it held in float32 on the acceleration
+scenario too). In a float32 program that XLA fuses
+differently (the Monte-Carlo's vmapped groups) the two can differ in the last bit, which the
+chaotic stick–slip closed loop amplifies: measured on 256 random Monte-Carlo surfaces, 1 fall
+outcome of 256 flips. ``W₁`` and ``b₁``
 start at a seeded random draw (Glorot-uniform, zero bias) so that the residual's gradient is not
 identically zero. Tuning (:mod:`twipjax.optimize.tuning`) moves the MLP's weights only; the paper
 part stays at its parameters. ``H`` hidden units give ``(F + 2) H + 1`` tuned numbers (321 at the
