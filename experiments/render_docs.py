@@ -540,8 +540,10 @@ def render_controller_comparison(_: str = "") -> str:
     tol = studies["sensor_tolerance"]
     if tol["status"] == "measured" and tol.get("cliffs"):
         channels = list(tol["cliffs"])
-        lines += ["", "Sensor-tolerance cliffs (the first level at which survival drops below "
-                  "0.5; > the grid's top when it never does):", "",
+        lines += ["", "Sensor-tolerance cliffs: the first level, from the mildest, at which "
+                  "survival drops below 0.5 (the mildest level itself, e.g. 0 noise or 262 144 "
+                  "counts/rev, when the law falls even there; none when it never does on the "
+                  "grid):", "",
                   "| controller | " + " | ".join(channels) + " |",
                   "|---|" + "---|" * len(channels)]
         for n in names:
