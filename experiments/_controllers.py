@@ -20,7 +20,7 @@ FLAG = "--controller"
 
 def add_argument(ap, what: str) -> None:
     """The repeatable ``--controller MODULE:OBJECT`` flag; ``what``: what it does in this script."""
-    ap.add_argument(FLAG, action="append", default=[], metavar="MODULE:OBJECT",
+    ap.add_argument("--controller", action="append", default=[], metavar="MODULE:OBJECT",
                     help=f"a user control law (twipjax.control.interface.Controller), e.g. "
                          f"twipjax.control.lqr:LQR_TRACTION; {what}")
 
