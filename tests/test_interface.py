@@ -292,6 +292,12 @@ def test_lqr_validation():
                                    LQR_TRACTION.params)
     np.testing.assert_allclose(np.asarray(moved.gains), np.e * LQR_TRACTION.params.gains,
                                rtol=1e-12)
+    wider = LQR_TRACTION.constrain(u._replace(log_slip_threshold=jnp.log(0.3),
+                                              log_slip_width=jnp.log(0.05)), LQR_TRACTION.params)
+    assert float(wider.slip_threshold) == pytest.approx(0.3)
+    assert float(wider.slip_width) == pytest.approx(0.05)
+    with pytest.raises(ValueError, match=r"got \[-1.0, 0.0\]"):
+        validate_lqr(lqr_params()._replace(yaw_gains=np.array([-1.0, 0.0])))
 
 
 # -- the residual example -------------------------------------------------------------------
