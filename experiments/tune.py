@@ -126,6 +126,82 @@ def schedules(k, total, horizon_steps, quick):
     return temperature, friction_t, horizon
 
 
+def read_checkpoint(path, digest, opt_state):
+    """``(params, opt_state, step, history)`` of the checkpoint at ``path``, its optimiser state
+    in the shapes and dtypes of ``opt_state``; a damaged file (SHA-256) or a checkpoint of another
+    configuration stops the run with a message, never resumes from it."""
+    try:
+        ck = verify_checksum(read_json(path), str(path))
+    except ValueError as e:  # truncated, edited or damaged: refuse, never resume from it
+        raise SystemExit(f"{e}. Delete it to start the run over (or restore a copy).") from None
+    if ck.get("schema") != CHECKPOINT_SCHEMA or ck.get("config_hash") != digest:
+        raise SystemExit(f"{path}: not a checkpoint of this configuration")
+    leaves, treedef = jax.tree.flatten(opt_state)
+    opt_state = jax.tree.unflatten(treedef, [jnp.asarray(v, dtype=leaf.dtype).reshape(leaf.shape)
+                                             for v, leaf in zip(ck["opt_state"], leaves)])
+    print(f"resumed at step {ck['step']}")
+    return ck["params"], opt_state, ck["step"], ck["history"]
+
+
+def write_checkpoint(path, digest, step, params: list, opt_state, history):
+    """Write the checkpoint atomically, with its SHA-256 (``params``: the flat coordinates)."""
+    atomic_write_json(path, with_checksum({
+        "schema": CHECKPOINT_SCHEMA, "version": 1, "config_hash": digest, "step": step,
+        "params": params,
+        "opt_state": [np.asarray(x).ravel().tolist() for x in jax.tree.leaves(opt_state)],
+        "history": history}))
+
+
+def stopped_at_resume(args, start) -> bool:
+    """Whether a resumed run is already at ``--stop-after`` (then it says so and stops)."""
+    if args.stop_after is not None and start >= args.stop_after:
+        print(f"stopped after step {start}; run again with --resume")
+        return True
+    return False
+
+
+def finish_step(args, k, finite, dropped, save_checkpoint) -> bool:
+    """After optimiser step ``k``: report a skipped update or dropped examples, checkpoint every
+    ``--checkpoint-every`` steps and at the end, and stop at ``--stop-after`` (returns True)."""
+    if not finite:
+        tqdm.write(f"step {k}: non-finite loss or gradient; update skipped")
+    elif dropped:
+        tqdm.write(f"step {k}: {dropped} of {args.batch} examples had a non-finite gradient "
+                   "and were left out of the mean")
+    if (k + 1) % args.checkpoint_every == 0 or k + 1 == args.steps:
+        save_checkpoint(k + 1)
+    if args.stop_after is not None and k + 1 >= args.stop_after:
+        save_checkpoint(k + 1)
+        print(f"stopped after step {k + 1}; run again with --resume")
+        return True
+    return False
+
+
+def cma_baseline(args, x0, env_per_step, loss):
+    """The CMA-ES baseline with the gradient run's simulation budget (``--steps`` × the env-steps
+    of one step): pycma from ``x0`` (σ 0.2, population 6, or 4 quick), each generation on the
+    next training batch (quick: the fixed one), a non-finite loss counted as 1e6.
+    ``loss(x float32, idx)`` is the exact loss. Returns ``(best x as float32, history)``."""
+    import cma
+
+    budget = args.steps * env_per_step
+    es = cma.CMAEvolutionStrategy(x0, 0.2, {"popsize": 6 if not args.quick else 4,
+                                            "seed": args.seed + 1, "verbose": -9})
+    history, used, gen = [], 0, 0
+    while used < budget:
+        xs = es.ask()
+        idx = jnp.arange(gen * args.batch, (gen + 1) * args.batch) if not args.quick else \
+            jnp.arange(args.batch)
+        fs = [float(loss(jnp.asarray(x, jnp.float32), idx)) for x in xs]
+        fs = [f if math.isfinite(f) else 1e6 for f in fs]
+        es.tell(xs, fs)
+        used += len(xs) * env_per_step
+        gen += 1
+        history.append({"env_steps": used, "best_loss": float(min(fs)),
+                        "mean_loss": float(np.mean(fs))})
+    return jnp.asarray(es.result.xbest, jnp.float32), history
+
+
 def main(argv=None):
     args = parse(argv)
     jax.config.update("jax_enable_x64", False)
@@ -170,28 +246,13 @@ def main(argv=None):
     n_fixed = args.batch if quick else 16  # examples in each fixed evaluation batch
     u, opt_state, start, history = u0, optimizer.init(u0), 0, []
     if args.resume and ckpt_path.exists():
-        try:
-            ck = verify_checksum(read_json(ckpt_path), str(ckpt_path))
-        except ValueError as e:  # truncated, edited or damaged: refuse, never resume from it
-            raise SystemExit(f"{e}. Delete it to start the run over (or restore a copy).") from None
-        if ck.get("schema") != CHECKPOINT_SCHEMA or ck.get("config_hash") != digest:
-            raise SystemExit(f"{ckpt_path}: not a checkpoint of this configuration")
-        u = tu.unflatten(jnp.asarray(ck["params"], jnp.float32))
-        leaves, treedef = jax.tree.flatten(opt_state)
-        opt_state = jax.tree.unflatten(treedef, [jnp.asarray(v, dtype=leaf.dtype).reshape(leaf.shape)
-                                                 for v, leaf in zip(ck["opt_state"], leaves)])
-        start, history = ck["step"], ck["history"]
-        print(f"resumed at step {start}")
-        if args.stop_after is not None and start >= args.stop_after:
-            print(f"stopped after step {start}; run again with --resume")
+        flat, opt_state, start, history = read_checkpoint(ckpt_path, digest, opt_state)
+        u = tu.unflatten(jnp.asarray(flat, jnp.float32))
+        if stopped_at_resume(args, start):
             return
 
     def save_checkpoint(step):
-        atomic_write_json(ckpt_path, with_checksum({
-            "schema": CHECKPOINT_SCHEMA, "version": 1, "config_hash": digest, "step": step,
-            "params": tu.flatten(u).tolist(),
-            "opt_state": [np.asarray(x).ravel().tolist() for x in jax.tree.leaves(opt_state)],
-            "history": history}))
+        write_checkpoint(ckpt_path, digest, step, tu.flatten(u).tolist(), opt_state, history)
 
     env_per_step = args.batch * steps_sim
     t_train = time.time()
@@ -213,18 +274,9 @@ def main(argv=None):
                         "eta_threshold": float(ctrl.eta_threshold), "alpha": float(ctrl.alpha),
                         "gains": np.asarray(ctrl.gains).tolist(),
                         **({"yaw_gains": np.asarray(ctrl.yaw_gains).tolist()} if full_plant else {})})
-        if not finite:
-            tqdm.write(f"step {k}: non-finite loss or gradient; update skipped")
-        elif dropped:
-            tqdm.write(f"step {k}: {dropped} of {args.batch} examples had a non-finite gradient "
-                       "and were left out of the mean")
         bar.set_postfix(loss=f"{float(loss):.4g}", eta=f"{float(ctrl.eta_threshold):.3f}",
                         alpha=f"{float(ctrl.alpha):.3f}")
-        if (k + 1) % args.checkpoint_every == 0 or k + 1 == args.steps:
-            save_checkpoint(k + 1)
-        if args.stop_after is not None and k + 1 >= args.stop_after:
-            save_checkpoint(k + 1)
-            print(f"stopped after step {k + 1}; run again with --resume")
+        if finish_step(args, k, finite, dropped, save_checkpoint):
             return
     bar.close()
     train_time = time.time() - t_train
@@ -317,25 +369,10 @@ def main(argv=None):
         jax.config.update("jax_enable_x64", False)
 
     # CMA-ES baseline with the same simulation budget ----------------------------------------------
-    import cma
-
-    budget = args.steps * env_per_step
-    es = cma.CMAEvolutionStrategy(tu.flatten(u0, tu.PAPER_FIELDS), 0.2, {"popsize": 6 if not quick else 4,
-                                                         "seed": args.seed + 1, "verbose": -9})
-    cma_history, used, gen = [], 0, 0
-    while used < budget:
-        xs = es.ask()
-        idx = jnp.arange(gen * args.batch, (gen + 1) * args.batch) if not quick else \
-            jnp.arange(args.batch)
-        fs = [float(exact_loss(tu.unflatten(jnp.asarray(x, jnp.float32), tu.PAPER_FIELDS, u0), idx,
-                               args.seed)) for x in xs]
-        fs = [f if math.isfinite(f) else 1e6 for f in fs]
-        es.tell(xs, fs)
-        used += len(xs) * env_per_step
-        gen += 1
-        cma_history.append({"env_steps": used, "best_loss": float(min(fs)),
-                            "mean_loss": float(np.mean(fs))})
-    cma_best = tu.unflatten(jnp.asarray(es.result.xbest, jnp.float32), tu.PAPER_FIELDS, u0)
+    xbest, cma_history = cma_baseline(
+        args, tu.flatten(u0, tu.PAPER_FIELDS), env_per_step,
+        lambda x, idx: exact_loss(tu.unflatten(x, tu.PAPER_FIELDS, u0), idx, args.seed))
+    cma_best = tu.unflatten(xbest, tu.PAPER_FIELDS, u0)
     monitor = jnp.arange(20_000, 20_000 + n_fixed)
     monitor_losses = {
         "paper_init": float(exact_loss(u0, monitor, args.seed)),
@@ -500,28 +537,13 @@ def tune_controller(args):
 
     u, opt_state, start, history = u0, optimizer.init(u0), 0, []
     if args.resume and ckpt_path.exists():
-        try:
-            ck = verify_checksum(read_json(ckpt_path), str(ckpt_path))
-        except ValueError as e:  # truncated, edited or damaged: refuse, never resume from it
-            raise SystemExit(f"{e}. Delete it to start the run over (or restore a copy).") from None
-        if ck.get("schema") != CHECKPOINT_SCHEMA or ck.get("config_hash") != digest:
-            raise SystemExit(f"{ckpt_path}: not a checkpoint of this configuration")
-        u = jnp.asarray(ck["params"], jnp.float32)
-        leaves, treedef = jax.tree.flatten(opt_state)
-        opt_state = jax.tree.unflatten(treedef, [jnp.asarray(v, dtype=leaf.dtype).reshape(leaf.shape)
-                                                 for v, leaf in zip(ck["opt_state"], leaves)])
-        start, history = ck["step"], ck["history"]
-        print(f"resumed at step {start}")
-        if args.stop_after is not None and start >= args.stop_after:
-            print(f"stopped after step {start}; run again with --resume")
+        flat, opt_state, start, history = read_checkpoint(ckpt_path, digest, opt_state)
+        u = jnp.asarray(flat, jnp.float32)
+        if stopped_at_resume(args, start):
             return
 
     def save_checkpoint(step):
-        atomic_write_json(ckpt_path, with_checksum({
-            "schema": CHECKPOINT_SCHEMA, "version": 1, "config_hash": digest, "step": step,
-            "params": np.asarray(u).tolist(),
-            "opt_state": [np.asarray(x).ravel().tolist() for x in jax.tree.leaves(opt_state)],
-            "history": history}))
+        write_checkpoint(ckpt_path, digest, step, np.asarray(u).tolist(), opt_state, history)
 
     env_per_step = args.batch * steps_law
     t_train = time.time()
@@ -541,41 +563,15 @@ def tune_controller(args):
                         "dropped_examples": dropped, "temperature": temperature,
                         "horizon_s": horizon * law_dt, "env_steps": (k + 1) * env_per_step,
                         "distance_from_initial": float(jnp.linalg.norm(u - u0))})
-        if not finite:
-            tqdm.write(f"step {k}: non-finite loss or gradient; update skipped")
-        elif dropped:
-            tqdm.write(f"step {k}: {dropped} of {args.batch} examples had a non-finite gradient "
-                       "and were left out of the mean")
         bar.set_postfix(loss=f"{float(loss):.4g}")
-        if (k + 1) % args.checkpoint_every == 0 or k + 1 == args.steps:
-            save_checkpoint(k + 1)
-        if args.stop_after is not None and k + 1 >= args.stop_after:
-            save_checkpoint(k + 1)
-            print(f"stopped after step {k + 1}; run again with --resume")
+        if finish_step(args, k, finite, dropped, save_checkpoint):
             return
     bar.close()
     train_time = time.time() - t_train
 
     # CMA-ES baseline with the same simulation budget, on the flattened u ------------------------
-    import cma
-
-    budget = args.steps * env_per_step
-    es = cma.CMAEvolutionStrategy(np.asarray(u0, float), 0.2,
-                                  {"popsize": 6 if not quick else 4, "seed": args.seed + 1,
-                                   "verbose": -9})
-    cma_history, used, gen = [], 0, 0
-    while used < budget:
-        xs = es.ask()
-        idx = jnp.arange(gen * args.batch, (gen + 1) * args.batch) if not quick else \
-            jnp.arange(args.batch)
-        fs = [float(exact_loss(jnp.asarray(x, jnp.float32), idx, args.seed)) for x in xs]
-        fs = [f if math.isfinite(f) else 1e6 for f in fs]
-        es.tell(xs, fs)
-        used += len(xs) * env_per_step
-        gen += 1
-        cma_history.append({"env_steps": used, "best_loss": float(min(fs)),
-                            "mean_loss": float(np.mean(fs))})
-    cma_best = jnp.asarray(es.result.xbest, jnp.float32)
+    cma_best, cma_history = cma_baseline(args, np.asarray(u0, float), env_per_step,
+                                         lambda x, idx: exact_loss(x, idx, args.seed))
 
     def law_at(v):
         """The loaded law (float64 where it was) with the coordinates ``v``."""
