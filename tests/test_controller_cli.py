@@ -5,7 +5,6 @@ Tiny runs in-process (40 samples of 0.3 s, one sensor channel on one profile, tu
 with 3 steps); the suite's compilation cache (tests/conftest.py) serves the repeated programs.
 """
 
-import importlib.util
 import json
 import shutil
 import subprocess
@@ -15,16 +14,13 @@ from pathlib import Path
 import jax
 import numpy as np
 import pytest
+from experiment_scripts import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _load(name):
-    spec = importlib.util.spec_from_file_location(f"experiments_{name}_cli",
-                                                  ROOT / "experiments" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(name, f"experiments_{name}_cli")
 
 
 mc_script = _load("monte_carlo")

@@ -1,24 +1,19 @@
 """The main job's realistic-sensor matrix and the sensor-tolerance study, run as scripts."""
 
-import importlib.util
 import json
 from pathlib import Path
 
 import jax
 import numpy as np
 import pytest
+from experiment_scripts import load_script
 
 from twipjax.optimize import sensor_tolerance as st
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _load(name):
-    spec = importlib.util.spec_from_file_location(f"experiments_{name}",
-                                                  ROOT / "experiments" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+_load = load_script
 
 
 @pytest.fixture(autouse=True)
