@@ -91,11 +91,10 @@ def scenario_rows(controllers: dict, trials: int, quick: bool):
     """Ideal-sensor outcomes and realistic-sensor survival of every (scenario, controller)."""
     robot = paper_robot()
     duration = 2.0 if quick else None
+    cells = stack([paper_scenario(s, robot, **({"duration": duration} if duration else {}))[0]
+                   for s in SCENARIOS])
     rows = []
     for name, law in controllers.items():
-        data = [paper_scenario(s, robot, **({"duration": duration} if duration else {}))[0]
-                for s in SCENARIOS]
-        cells = stack(data)
         ctrl = stack_params(law, [law.params] * len(SCENARIOS))
         ideal = jax.jit(lambda d, c: reproduce.grid_outcomes(robot, d, c))(cells, ctrl)
         if trials:
