@@ -62,6 +62,7 @@ from _results import COMMITTED, add_check_argument, check  # noqa: E402
 from twipjax.control.controller import paper_controller  # noqa: E402
 from twipjax.control.frozen import FrozenController, config_from_params  # noqa: E402
 from twipjax.jsonio import atomic_write_json, read_json, verify_checksum, with_checksum  # noqa: E402
+from twipjax.optimize import gradient_estimators as ge  # noqa: E402
 from twipjax.optimize import monte_carlo as mc  # noqa: E402
 from twipjax.optimize import tuning as tu  # noqa: E402
 from twipjax.scenarios import stack  # noqa: E402
@@ -118,8 +119,8 @@ def parse(argv):
 
 def schedules(k, total, horizon_steps, quick):
     frac = k / max(total - 1, 1)
-    temperature = 0.1 * (0.1 ** frac)  # 0.1 -> 0.01
-    friction_t = 0.02 * (0.25 ** frac)  # 0.02 -> 0.005
+    temperature = ge.anneal(frac, 0.1, 0.01)
+    friction_t = ge.anneal(frac, 0.02, 0.005)
     ramp = min(1.0, frac / 0.6)
     h0 = horizon_steps if quick else 2000
     horizon = int(h0 + ramp * (horizon_steps - h0))

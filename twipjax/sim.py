@@ -45,6 +45,7 @@ from twipjax.dynamics.sensors import (
     push_history,
 )
 from twipjax.dynamics.surface import Surface
+from twipjax.optimize.gradient_estimators import stop_gradient_where
 
 FALL_ANGLE = math.radians(FALL_ANGLE_DEG)
 
@@ -99,6 +100,7 @@ class Trajectory(NamedTuple):
     measurement: Measurement  # what the controller was given, each (n, ...)
     diverged: Any = None  # (n,) bool, the state became non-finite in this period (and was held)
     command: Any = None  # (n, 2) N·m, the controller's wheel-torque commands (before any clip)
+    pitch_rate: Any = None  # (n,) rad/s, θ̇
 
 
 def wheel_slip(kin, robot: RobotParams):
@@ -256,7 +258,7 @@ def _closed_loop(plant_name, initial_state, robot, surface, controller, sensors,
             yaw_rate=kin.yaw_rate, wheel_rate=kin.wheel_rate, slip=wheel_slip(kin, robot),
             torque=kin.wheel_torque, normal_force=normal, mu_k=mu_k, v_ref=ref.v_ref,
             yaw_rate_ref=ref.yaw_rate_ref, fallen=stopped, info=info, measurement=delivered,
-            diverged=~finite, command=torques,
+            diverged=~finite, command=torques, pitch_rate=kin.pitch_rate,
         )
         return carry, (row, ~finite)
 
@@ -359,6 +361,7 @@ def simulate_reduce(
     unroll: int = 1,
     remat: bool = False,
     temperature=None,
+    gradient_cut: Callable | None = None,
 ):
     """The closed loop for ``steps`` periods, folded into an accumulator (no trajectory kept).
 
@@ -371,6 +374,14 @@ def simulate_reduce(
     contact solve's :data:`~twipjax.dynamics.full.REMAT_SAVED`, 20 floats) and recomputes the
     rest, trading flops for memory traffic. ``controller`` and ``temperature``: as in
     :func:`simulate`.
+
+    ``gradient_cut(acc) -> bool`` (static callable, optional): evaluated at the start of every
+    period on the accumulator so far; where it is true, reverse mode is cut there: the closed
+    loop's whole carry (plant, controller, sensor and delay-line state) enters the period through
+    ``stop_gradient``, so no cotangent flows back past it, while the forward values are unchanged
+    (:func:`twipjax.optimize.gradient_estimators.stop_gradient_where`). The reduction decides
+    where (a window boundary, a contact switch) and adds what it wants at the cut (a terminal
+    value): :func:`twipjax.optimize.tuning.example_loss` does both.
     """
     carry0, step, *_ = _closed_loop(plant_name, initial_state, robot, surface, controller, sensors,
                                     key, smoothing, substeps, fall_angle, temperature)
@@ -378,6 +389,8 @@ def simulate_reduce(
 
     def body(state, k):
         carry, acc = state
+        if gradient_cut is not None:
+            carry = stop_gradient_where(gradient_cut(acc), carry)
         was_stopped = carry[4]
         carry, (row, bad) = step(carry, (k, reference(k * dt)))
         return (carry, reduce(acc, row, k, was_stopped, bad)), None

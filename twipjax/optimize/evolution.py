@@ -12,7 +12,9 @@ CMA-ES's best sample is a best on one training batch, not an estimate of the opt
   IPOP restarts (on pycma's own stop criteria, from ``x0`` with the population doubled). pycma is
   host-side Python, so its state is the mutable ``cma.CMAEvolutionStrategy`` (ask/tell mutate it
   and return it); it is not jittable.
-* :func:`evosax_es`: evosax's ``CMA_ES``, ``Open_ES`` (Adam on the antithetic, centred-rank
+* :func:`evosax_es`: evosax's ``CMA_ES``, ``Sep_CMA_ES`` (Ros & Hansen 2008: a diagonal
+  covariance, O(n) per generation where full CMA-ES is O(n²) in memory and O(n²)–O(n³) in time,
+  the practical CMA at hundreds of parameters), ``Open_ES`` (Adam on the antithetic, centred-rank
   estimate) and ``GuidedES`` (Maheswaranathan et al. 2018: the search covariance leans towards the
   subspace of the last surrogate gradients, here the pathwise gradient passed to ``tell`` as
   ``grad``); ask and tell are jitted by evosax, the population's evaluation by the caller. evosax
@@ -28,7 +30,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-EVOSAX_METHODS = {"evosax_cma": "CMA_ES", "evosax_openes": "Open_ES", "guided_es": "GuidedES"}
+EVOSAX_METHODS = {"evosax_cma": "CMA_ES", "evosax_sep_cma": "Sep_CMA_ES", "evosax_openes": "Open_ES",
+                  "guided_es": "GuidedES"}
+_COVARIANCE_METHODS = ("evosax_cma", "evosax_sep_cma")  # σ₀ is std_init; no optimiser
 
 
 class AskTell(NamedTuple):
@@ -120,20 +124,21 @@ class _EvoState(NamedTuple):
 
 
 def evosax_es(method: str, x0, sigma0: float, popsize: int, lr: float = 0.05) -> AskTell:
-    """evosax ``method`` (a key of :data:`EVOSAX_METHODS`) from ``x0``: CMA-ES at σ₀; OpenES and
+    """evosax ``method`` (a key of :data:`EVOSAX_METHODS`) from ``x0``: CMA-ES and sep-CMA-ES
+    at σ₀; OpenES and
     GuidedES at a constant σ₀ with Adam (``lr``) on their estimate. Non-finite fitness is
     replaced by the population's worst finite value plus 1 (evosax ranks or weights it)."""
     if method not in EVOSAX_METHODS:
         raise ValueError(f"evosax method {method!r}: expected one of {tuple(EVOSAX_METHODS)}")
     x0 = _check(x0, sigma0)
-    if popsize < 2 or (method != "evosax_cma" and popsize % 2):
+    if popsize < 2 or (method not in _COVARIANCE_METHODS and popsize % 2):
         raise ValueError(f"{method}: popsize must be >= 2 (and even for OpenES/GuidedES), got {popsize}")
     import optax
     from evosax import algorithms
 
     cls = getattr(algorithms, EVOSAX_METHODS[method])
     mean0 = jnp.asarray(x0, dtype=jnp.result_type(float))
-    if method == "evosax_cma":
+    if method in _COVARIANCE_METHODS:
         algo = cls(population_size=popsize, solution=mean0)
         params = algo.default_params.replace(std_init=sigma0)
     else:

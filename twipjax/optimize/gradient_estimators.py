@@ -27,9 +27,34 @@ env-steps; a gradient (value and reverse-mode gradient) costs one forward plus o
 pass, counted as 2H. α-order evaluates both estimators at the same N points: N forward and N
 gradient rollouts.
 
+* **inverse-variance weighting**: ``ĝ_iv = α ĝ₁ + (1 − α) ĝ₀`` with ``α = v₀ / (v₀ + v₁)``
+  every step, the minimum-variance combination of two unbiased estimates, without α-order's bias
+  bound (it trusts the first-order estimate as far as its variance alone says).
+
 The estimators take the losses or gradients already evaluated at the points they ask for
 (:func:`smoothing_points`); the caller owns the evaluation (and applies ``jit``/``vmap``), and
 :func:`estimate` is the one loop that ties them together.
+
+**Truncated backpropagation through a rollout** (Xu et al., ICLR 2022, SHAC; Georgiev et al.,
+ICML 2024, AHAC). A rollout of H periods with state ``s_k`` and per-period cost ``c_k``; the
+pathwise gradient of ``Σ_k c_k`` multiplies H state Jacobians, which through stick–slip contact
+explodes or is dominated by the relaxation's stiff transitions. The primitives here cut it:
+
+* :func:`stop_gradient_where` stops the gradient of the whole state where a cut is traced true
+  (forward values unchanged), the one primitive :func:`twipjax.sim.simulate_reduce` applies at the
+  start of a period (its ``gradient_cut``);
+* **windows** (:func:`window_end`): a cut after every K periods, and a terminal value
+  :func:`quadratic_value` ``V(z) = zᵀ P z`` added at each window end so that the cost beyond the
+  cut still pulls on the window's parameters (the estimator is the gradient of
+  ``Σ_k c_k + Σ_cuts V(z_cut)``, each window's state entering as a constant);
+* **adaptive truncation** (:func:`contact_mode`, :func:`contact_switched`): a cut (with the same
+  value) wherever a wheel's contact switches between stick (``|slip| ≤ tolerance``) and slip;
+* **annealing** (:func:`anneal`): the relaxation's temperatures go geometrically toward exact over
+  training.
+
+:func:`twipjax.optimize.tuning.example_loss` (its ``truncation``) assembles them on the closed
+loop, with ``P`` from the linearised model's LQR Riccati solution (an analytic critic:
+:func:`twipjax.optimize.tuning.value_matrix`).
 """
 
 from __future__ import annotations
@@ -39,7 +64,7 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-KINDS = ("pathwise", "zeroth_order", "first_order", "alpha_order")
+KINDS = ("pathwise", "zeroth_order", "first_order", "alpha_order", "inverse_variance")
 """Estimator names accepted by :func:`estimate`."""
 
 
@@ -114,6 +139,64 @@ def alpha_blend(zeroth_samples, first_samples, gamma_ratio: float = 2.0, z: floa
     return alpha * g1 + (1 - alpha) * g0, AlphaInfo(alpha, v0, v1, eps, gap)
 
 
+def inverse_variance_blend(zeroth_samples, first_samples):
+    """``(ĝ_iv (n,), AlphaInfo)``: the per-step inverse-variance blend (module docstring),
+    ``α = v₀ / (v₀ + v₁)``, of the per-pair zeroth-order and per-sample first-order estimates.
+    ``AlphaInfo.confidence`` is α-order's ε = 1.96 √v₀, for the log only."""
+    g0 = jnp.mean(zeroth_samples, axis=0)
+    g1 = jnp.mean(first_samples, axis=0)
+    v0 = _mean_variance(zeroth_samples)
+    v1 = _mean_variance(first_samples)
+    alpha = v0 / jnp.maximum(v0 + v1, jnp.finfo(jnp.result_type(v0)).tiny)
+    return alpha * g1 + (1 - alpha) * g0, AlphaInfo(alpha, v0, v1, 1.96 * jnp.sqrt(v0),
+                                                    jnp.linalg.norm(g1 - g0))
+
+
+def stop_gradient_where(cut, tree):
+    """``tree`` with the gradient of its floating-point leaves stopped where ``cut`` (() bool,
+    traced) is true; forward values are unchanged and other leaves (flags, counters) pass."""
+    def one(a):
+        a = jnp.asarray(a)
+        if not jnp.issubdtype(a.dtype, jnp.inexact):
+            return a
+        return jnp.where(cut, jax.lax.stop_gradient(a), a)
+
+    return jax.tree.map(one, tree)
+
+
+def window_end(k, window):
+    """() bool: period ``k`` (0-based) is the last of a window of ``window`` periods,
+    ``(k + 1) % window == 0``; ``window <= 0`` (traced or not): never (no windows)."""
+    window = jnp.asarray(window)
+    return (window > 0) & ((jnp.asarray(k) + 1) % jnp.maximum(window, 1) == 0)
+
+
+def contact_mode(slip, tolerance):
+    """Bool array of ``slip``'s shape: each contact slides (``|slip| > tolerance``, m/s) rather
+    than sticks. ``slip``: the wheels' slip velocities (m/s), e.g. ``Trajectory.slip``."""
+    return jnp.abs(slip) > tolerance
+
+
+def contact_switched(previous_mode, mode):
+    """() bool: some contact changed between stick and slip from one period to the next."""
+    return jnp.any(jnp.asarray(previous_mode) != jnp.asarray(mode))
+
+
+def quadratic_value(z, p):
+    """() the terminal value ``zᵀ P z`` of state deviation ``z`` (n,) under ``P`` (n, n)."""
+    z = jnp.asarray(z)
+    return z @ (jnp.asarray(p) @ z)
+
+
+def anneal(fraction, start, end):
+    """The temperature at ``fraction`` ∈ [0, 1] of training (clipped): geometric from ``start``
+    to ``end``, ``start (end / start)^fraction``; both must be > 0 (host-side check)."""
+    if not (float(start) > 0 and float(end) > 0):
+        raise ValueError(f"anneal: start and end must be > 0, got {start}, {end}")
+    f = min(max(float(fraction), 0.0), 1.0)
+    return float(start) * (float(end) / float(start)) ** f
+
+
 def estimate(kind: str, key, x, sigma, n_samples: int, forward: Callable, gradient: Callable,
              gamma_ratio: float = 2.0):
     """``(loss, ĝ (n,), RolloutCount, AlphaInfo | None)`` of estimator ``kind`` (:data:`KINDS`).
@@ -122,13 +205,14 @@ def estimate(kind: str, key, x, sigma, n_samples: int, forward: Callable, gradie
     (N, n))`` smooth losses and gradients are the caller's (row i of the points is sample i; the
     caller decides its examples, a pair of antithetic rows sharing theirs). ``pathwise``: the
     gradient at ``x`` itself, ``n_samples`` rows (σ unused); ``zeroth_order``: ``n_samples`` exact
-    rollouts; ``first_order``: ``n_samples`` gradients at the smoothing points; ``alpha_order``:
-    both at the same points. ``loss`` is the mean of the losses evaluated (exact where there are
-    any)."""
+    rollouts; ``first_order``: ``n_samples`` gradients at the smoothing points; ``alpha_order``
+    and ``inverse_variance``: both at the same points. ``loss`` is the mean of the losses
+    evaluated (exact where there are any)."""
     if kind not in KINDS:
         raise ValueError(f"estimator {kind!r}: expected one of {KINDS}")
-    if n_samples < (4 if kind == "alpha_order" else 1):
-        raise ValueError(f"estimator {kind!r}: n_samples must be >= 1 (>= 4 for alpha_order: "
+    blended = kind in ("alpha_order", "inverse_variance")
+    if n_samples < (4 if blended else 1):
+        raise ValueError(f"estimator {kind!r}: n_samples must be >= 1 (>= 4 for the blends: "
                          f"the zeroth-order variance needs two pairs), got {n_samples}")
     if kind == "pathwise":
         losses, grads = gradient(jnp.broadcast_to(x, (n_samples,) + jnp.shape(x)))
@@ -144,5 +228,8 @@ def estimate(kind: str, key, x, sigma, n_samples: int, forward: Callable, gradie
     values = forward(points)
     _, grads = gradient(points)
     _, per_pair = zeroth_order(values, eps, sigma)
-    g, info = alpha_blend(per_pair, grads, gamma_ratio)
+    if kind == "inverse_variance":
+        g, info = inverse_variance_blend(per_pair, grads)
+    else:
+        g, info = alpha_blend(per_pair, grads, gamma_ratio)
     return jnp.mean(values), g, RolloutCount(forward=n_samples, gradient=n_samples), info

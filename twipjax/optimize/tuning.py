@@ -35,6 +35,19 @@ the stick/slip friction at ``friction_temperature``. Long unstable rollouts expl
 twipjax uses a **horizon curriculum by masking**: the loss only counts periods ``k < horizon``
 (``horizon`` grows during training), so no cotangent flows back from beyond it, while the compiled
 rollout length stays fixed (one compile).
+
+**Truncated backpropagation** (``truncation``, a :class:`Truncation`; all of it traced, so one
+compile serves every window length): the closed loop's state enters period ``k + 1`` through
+``stop_gradient`` after every window of K periods and, with ``contact_switch``, after every
+period in which a wheel's contact switched between stick and slip
+(:mod:`twipjax.optimize.gradient_estimators`). At each cut inside the horizon a terminal value
+``V = zᵀ P̄ z`` of ``z = [θ, V − V_ref, θ̇, 0]`` enters the *gradient* only: the loss returned is
+``L + (ΣV − stop_gradient(ΣV)) / H``, so its value is the plain loss and its gradient is the
+truncated estimator's. ``P̄`` (:func:`value_matrix`) is the LQR cost-to-go of the linearised
+model at the nominal robot with ``Q``, ``R`` taken from the loss's weights, divided by the period
+so that it is in the loss's per-period units (an analytic critic; the integrator's entry of ``z``
+is 0 because the integrator state is the controller's own). The value knows nothing of slip, the
+fall barrier or yaw.
 """
 
 from __future__ import annotations
@@ -52,6 +65,7 @@ from twipjax.control.interface import Controller
 from twipjax.dynamics import full, longitudinal
 from twipjax.dynamics.friction import ContactSmoothing
 from twipjax.dynamics.params import RobotParams
+from twipjax.optimize import gradient_estimators as ge
 from twipjax.optimize import monte_carlo as mc
 
 FALL_BARRIER_DEG = 40.0
@@ -101,6 +115,33 @@ class LossWeights(NamedTuple):
     fall: float = 0.1
     chatter: float = 0.0
     yaw: float = 1.0
+
+
+class Truncation(NamedTuple):
+    """Where :func:`example_loss` cuts reverse mode and what it adds at a cut (module docstring).
+    Every field may be traced."""
+
+    window: Any = 0  # () int, periods K per window; <= 0: no windows
+    contact_switch: Any = False  # () bool, also cut where a wheel switches stick <-> slip
+    value: Any = None  # (4, 4) P̄ of value_matrix, or None: no terminal value
+    slip_tolerance: Any = 1e-3  # () m/s, |slip| above it counts as sliding
+
+
+def value_matrix(nominal: RobotParams, weights: LossWeights = LossWeights(), dt: float = 1e-3,
+                 rate_weight: float = 1e-6, integral_weight: float = 1e-6) -> np.ndarray:
+    """(4, 4) ``P̄ = P / dt``: the LQR cost-to-go of :func:`twipjax.dynamics.linear.lqi_design`
+    at ``nominal`` with ``Q = diag(w_pitch, w_track, rate_weight, integral_weight)`` and
+    ``R = w_effort / (2 τ_max)²`` (the loss's weights; the loss does not weigh θ̇ or the
+    integral, so they get ``rate_weight`` and ``integral_weight``, small but positive as the
+    Riccati solution needs), per period of ``dt`` s. Host-side (numpy)."""
+    from twipjax.dynamics.linear import lqi_design
+
+    if not dt > 0:
+        raise ValueError(f"value_matrix: dt must be > 0, got {dt}")
+    r = weights.effort / (2.0 * float(nominal.torque_max)) ** 2
+    design = lqi_design(nominal, q=(weights.pitch, weights.tracking, rate_weight,
+                                    integral_weight), r=r)
+    return np.asarray(design.cost_to_go, dtype=float) / dt
 
 
 def check_fields(fields) -> tuple:
@@ -206,7 +247,7 @@ def example_loss(index, u, base: ControllerParams | Controller, seed, dist: mc.D
                  nominal: RobotParams, steps: int, horizon, temperature, friction_temperature,
                  weights: LossWeights = LossWeights(), scenario: str = "random",
                  fields: tuple = PAPER_FIELDS, remat: bool = False, plant: str = "longitudinal",
-                 yaw_rate_ref: tuple = (0.0, 0.0)):
+                 yaw_rate_ref: tuple = (0.0, 0.0), truncation: Truncation | None = None):
     """Loss of one sampled example (see the module docstring); ``index`` picks the sample.
 
     ``base``: the paper's ``ControllerParams`` (``u`` an :class:`Unconstrained`, the ``fields``
@@ -215,7 +256,9 @@ def example_loss(index, u, base: ControllerParams | Controller, seed, dist: mc.D
     run at limiter temperature ``temperature``.
     ``plant`` (static): ``"longitudinal"`` or ``"full"``. ``yaw_rate_ref`` (static ``(low,
     high)`` rad/s): the yaw-rate reference ψ̇_ref, uniform on that range, applies from the
-    sample's ``t_step`` on (0 before), with V_ref's step."""
+    sample's ``t_step`` on (0 before), with V_ref's step. ``truncation``: the truncated
+    estimator's cuts and terminal value (module docstring); None (default): the full pathwise
+    gradient."""
     key = jax.random.fold_in(jax.random.PRNGKey(seed), index)
     k_params, _, k_noise = jax.random.split(key, 3)  # the same streams as the Monte-Carlo's
     p = mc.sample_params(k_params, dist, scenario)
@@ -243,7 +286,7 @@ def example_loss(index, u, base: ControllerParams | Controller, seed, dist: mc.D
     width = jnp.radians(FALL_BARRIER_WIDTH_DEG)
 
     def reduce(acc, row, k, was_stopped, bad):
-        total, tau_prev = acc
+        total, tau_prev = acc[:2]
         tau = total_torque(row)
         on = (k < horizon).astype(total.dtype)
         slip = jnp.mean(row.slip)
@@ -255,33 +298,52 @@ def example_loss(index, u, base: ControllerParams | Controller, seed, dist: mc.D
                 + weights.fall * barrier
                 + weights.chatter * ((tau - tau_prev) / scale) ** 2
                 + weights.yaw * (row.yaw_rate - row.yaw_rate_ref) ** 2)
-        return total + on * term, tau
+        if truncation is None:
+            return total + on * term, tau
+        _, _, mode_prev, _, values = acc
+        mode = ge.contact_mode(row.slip, truncation.slip_tolerance)
+        switched = ge.contact_switched(mode_prev, mode) & jnp.asarray(truncation.contact_switch)
+        cut = (ge.window_end(k, truncation.window) | switched) & (k + 1 < horizon)
+        if truncation.value is not None:
+            z = jnp.stack([row.pitch, row.v - row.v_ref, row.pitch_rate, jnp.zeros_like(row.v)])
+            values = values + jnp.where(cut, ge.quadratic_value(z, truncation.value), 0.0)
+        return total + on * term, tau, mode, cut, values
 
-    total, _ = sim.simulate_reduce(
-        plant, init, reference, steps, robot, mc.sample_surface(p), ctrl, reduce,
-        (jnp.zeros(()), jnp.zeros(())), mc.sample_sensors(p), k_noise,
-        ContactSmoothing(friction=friction_temperature), remat=remat, temperature=temperature)
+    zero = jnp.zeros(())
+    acc0 = (zero, zero)
+    if truncation is not None:
+        acc0 = (zero, zero, jnp.zeros(2, bool), jnp.zeros((), bool), zero)
+    acc = sim.simulate_reduce(
+        plant, init, reference, steps, robot, mc.sample_surface(p), ctrl, reduce, acc0,
+        mc.sample_sensors(p), k_noise, ContactSmoothing(friction=friction_temperature),
+        remat=remat, temperature=temperature,
+        gradient_cut=None if truncation is None else (lambda a: a[3]))
+    total = acc[0]
+    if truncation is not None:  # the value's gradient only; the loss's value is unchanged
+        total = total + (acc[4] - jax.lax.stop_gradient(acc[4]))
     return total / jnp.maximum(jnp.minimum(horizon, steps), 1)
 
 
 def batch_loss(u, indices, base, seed, dist, nominal, steps, horizon, temperature,
                friction_temperature, weights=LossWeights(), scenario="random",
-               fields=PAPER_FIELDS, remat=False, plant="longitudinal", yaw_rate_ref=(0.0, 0.0)):
+               fields=PAPER_FIELDS, remat=False, plant="longitudinal", yaw_rate_ref=(0.0, 0.0),
+               truncation=None):
     """Mean :func:`example_loss` over an index batch (vmapped); ``remat``: see
     :func:`twipjax.sim.simulate_reduce`."""
     losses = jax.vmap(lambda i: example_loss(i, u, base, seed, dist, nominal, steps, horizon,
                                              temperature, friction_temperature, weights,
                                              scenario, fields, remat, plant,
-                                             yaw_rate_ref))(indices)
+                                             yaw_rate_ref, truncation))(indices)
     return jnp.mean(losses)
 
 
 def batch_value_and_grad(u, indices, base, seed, dist, nominal, steps, horizon, temperature,
                          friction_temperature, weights=LossWeights(), scenario="random",
                          fields=PAPER_FIELDS, remat=False, plant="longitudinal",
-                         yaw_rate_ref=(0.0, 0.0)):
+                         yaw_rate_ref=(0.0, 0.0), truncation=None):
     """``(loss, grads, dropped)``: the mean loss and gradient over the examples of the batch
-    whose own loss and gradient are finite, and how many were dropped.
+    whose own loss and gradient are finite, and how many were dropped. ``truncation``: see
+    :func:`example_loss` (the gradient is then the truncated estimator's).
 
     Reverse mode through a 6 s closed loop in float32 occasionally overflows for one example (the
     estimators difference the plant state twice per period, so backward cotangents reach ~1e14
@@ -294,7 +356,7 @@ def batch_value_and_grad(u, indices, base, seed, dist, nominal, steps, horizon, 
                                                          horizon, temperature,
                                                          friction_temperature, weights, scenario,
                                                          fields, remat, plant,
-                                                         yaw_rate_ref))(u)
+                                                         yaw_rate_ref, truncation))(u)
 
     losses, grads = jax.vmap(one)(indices)
     ok = jnp.isfinite(losses)
