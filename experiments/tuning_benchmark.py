@@ -20,9 +20,27 @@ controller; ``tuning.flatten``'s n = 5·S·M + 1). Methods (family):
   Adam (:mod:`twipjax.optimize.gradient_estimators`);
 * ``alpha_order`` (gradient): Suh et al.'s blend of the first-order (smooth, at the same R
   perturbed points) and zeroth-order estimates (2R rollouts); α is logged every step;
+* ``inverse_variance`` (gradient): the per-step inverse-variance blend of the same two estimates
+  (``gradient_estimators.inverse_variance_blend``), annealed;
+* ``tune_recipe`` (gradient): ``tune.py``'s own recipe: the pathwise gradient at the point over
+  ``--recipe-batch`` examples (32), the limiter temperature annealed 0.1 -> 0.01 and the
+  friction's 0.02 -> 0.005 over the budget (``gradient_estimators.anneal``), Adam, clipping;
+* ``windowed`` (gradient): ``pathwise`` (R rows of B examples at the point) on the same anneal,
+  with windowed backpropagation (``tuning.Truncation``: windows of ``--window`` K periods, the
+  LQR terminal value ``tuning.value_matrix``);
+* ``windowed_adaptive`` (gradient): ``windowed`` plus cuts at every stick/slip switch;
 * ``guided_es`` (es): evosax GuidedES with the pathwise gradient at its mean as the surrogate;
 * ``pycma_ipop`` (es): pycma CMA-ES, default population 4 + ⌊3 ln n⌋, IPOP restarts, exact loss;
-* ``evosax_cma``, ``evosax_openes`` (es): evosax CMA-ES / OpenES on the exact loss, population P.
+* ``evosax_cma``, ``evosax_sep_cma``, ``evosax_openes`` (es): evosax CMA-ES, sep-CMA-ES
+  (diagonal covariance) and OpenES on the exact loss, population P (default: 4 + ⌊3 ln n⌋
+  rounded up to a multiple of R).
+
+``pycma_ipop`` and ``evosax_cma`` are skipped above 300 parameters (a full covariance is
+impractical there). Size 321 is the learned residual law (``twipjax.control.residual``).
+
+**Budget**: ``--budget-env-steps`` E per run (the run stops at the first iteration that reaches
+it; ``--budget-s`` caps the wall time as well), evaluated on held-out examples every E /
+(evals − 1) env-steps; the anneal's fraction is the env-steps spent over E.
 
 The ES methods evaluate each population on one example batch (common random numbers); a
 population larger than R is evaluated R rows at a time (pycma's last chunk is padded: its padded
@@ -86,10 +104,25 @@ SCHEMA = "twipjax.tuning_benchmark"
 VERSION = 1
 RUN_SCHEMA = "twipjax.tuning_benchmark_run"
 FAMILY = {"pathwise": "gradient", "zeroth_order": "gradient", "alpha_order": "gradient",
-          "guided_es": "es", "pycma_ipop": "es", "evosax_cma": "es", "evosax_openes": "es"}
+          "inverse_variance": "gradient", "tune_recipe": "gradient", "windowed": "gradient",
+          "windowed_adaptive": "gradient",
+          "guided_es": "es", "pycma_ipop": "es", "evosax_cma": "es", "evosax_sep_cma": "es",
+          "evosax_openes": "es"}
 METHODS = tuple(FAMILY)
-SCHEDULE_SHAPES = {6: None, 51: (2, 5), 501: (10, 10)}
-"""n_params -> (speed knots, friction knots) of the gain schedule; 6: the constant law."""
+ANNEALED = ("tune_recipe", "windowed", "windowed_adaptive", "inverse_variance")
+"""Methods on tune.py's temperature anneal (limiter 0.1 -> 0.01, friction 0.02 -> 0.005, over
+the env-step budget); the others keep SMOOTH_T, SMOOTH_FRICTION_T."""
+RECIPE_BATCH = ("tune_recipe",)
+"""Methods taking tune.py's step: the pathwise gradient at x over ``--recipe-batch`` examples
+(the windowed methods take one call of R rows of B examples, as ``pathwise``)."""
+FULL_COVARIANCE = ("pycma_ipop", "evosax_cma")
+"""Skipped above FULL_COVARIANCE_MAX_N parameters: their n x n covariance is impractical there
+(the issue's rule; sep-CMA-ES and OpenES are the ES baselines at those sizes)."""
+FULL_COVARIANCE_MAX_N = 300
+SCHEDULE_SHAPES = {6: None, 51: (2, 5), 321: "residual", 501: (10, 10)}
+"""n_params -> (speed knots, friction knots) of the gain schedule; 6: the constant law; 321: the
+learned residual law (``twipjax.control.residual.RESIDUAL``: the paper's law plus an MLP of 321
+weights, starting at exactly the paper's law)."""
 FULL_YAW_RATE_REF = (-1.0, 1.0)  # rad/s, as tune.py --plant full
 HELDOUT_SEED = 10_000
 NONFINITE_LOSS = 1e9
@@ -105,7 +138,14 @@ def parse(argv):
     ap.add_argument("--seeds", type=int, default=None, help="seeds per method and size (default 5)")
     ap.add_argument("--methods", default=None, help=f"comma-separated, from {','.join(METHODS)}")
     ap.add_argument("--plant", default="full", choices=("full", "longitudinal"))
-    ap.add_argument("--budget-s", type=float, default=None, help="wall-time budget per run (s)")
+    ap.add_argument("--budget-s", type=float, default=None, help="wall-time cap per run (s)")
+    ap.add_argument("--budget-env-steps", type=float, default=None,
+                    help="env-step budget per run (the primary budget)")
+    ap.add_argument("--window", type=int, default=None, help="windowed methods' K (periods)")
+    ap.add_argument("--recipe-batch", type=int, default=32,
+                    help="examples per step of tune_recipe and the windowed methods")
+    ap.add_argument("--methods-for", action="append", default=[], metavar="N=M1,M2",
+                    help="the methods of size N (overrides --methods there; repeatable)")
     ap.add_argument("--horizon", type=int, default=None, help="periods per rollout (1 ms each)")
     ap.add_argument("--batch", type=int, default=None, help="examples per rollout row (B)")
     ap.add_argument("--rows", type=int, default=None,
@@ -123,16 +163,16 @@ def parse(argv):
     args.cluster = mpr.start(args)  # before anything touches a JAX backend
     gpu = jax.default_backend() == "gpu"
     q = args.quick
-    defaults = dict(sizes="6" if q else "6,51,501", seeds=1 if q else 5,
+    defaults = dict(sizes="6" if q else "6,51,321,501", seeds=1 if q else 5,
                     methods="pathwise,alpha_order,pycma_ipop" if q else ",".join(METHODS),
-                    budget_s=1.0 if q else (4.0 if gpu else 10.0), horizon=300 if q else 3000,
+                    budget_s=1.0 if q else 3600.0, horizon=300 if q else 2000,
+                    budget_env_steps=2e4 if q else (2e9 if gpu else 2e6),
+                    window=50 if q else 200,
                     batch=2 if q else (8 if gpu else 4), rows=4 if q else (256 if gpu else 4),
                     heldout_calls=1 if q else (2 if gpu else 2), evals=3 if q else 6)
     for k, v in defaults.items():
         if getattr(args, k) is None:
             setattr(args, k, v)
-    if args.popsize is None:
-        args.popsize = 2 * args.rows if not gpu else 4 * args.rows
     try:
         args.sizes = [int(s) for s in str(args.sizes).split(",")]
     except ValueError:
@@ -144,14 +184,41 @@ def parse(argv):
     bad = [m for m in args.methods if m not in FAMILY]
     if bad or not args.methods:
         ap.error(f"--methods: from {METHODS}, got {bad or args.methods}")
-    for k in ("seeds", "horizon", "batch", "rows", "popsize", "heldout_calls", "evals"):
+    per_size = {}
+    for spec in args.methods_for:
+        n, _, ms = spec.partition("=")
+        try:
+            n = int(n)
+        except ValueError:
+            ap.error(f"--methods-for: N=M1,M2 with N an integer, got {spec!r}")
+        ms = [m for m in ms.split(",") if m]
+        bad = [m for m in ms if m not in FAMILY]
+        if n not in SCHEDULE_SHAPES or bad or not ms:
+            ap.error(f"--methods-for {spec!r}: N from {sorted(SCHEDULE_SHAPES)}, methods from "
+                     f"{METHODS}")
+        per_size[n] = ms
+    args.size_methods = {n: [m for m in per_size.get(n, args.methods)
+                             if not (m in FULL_COVARIANCE and n > FULL_COVARIANCE_MAX_N)]
+                         for n in args.sizes}
+    for k in ("seeds", "horizon", "batch", "rows", "heldout_calls", "evals", "window",
+              "recipe_batch"):
         if getattr(args, k) <= 0:
             ap.error(f"--{k.replace('_', '-')} must be positive")
-    if args.rows % 2 or args.popsize % args.rows:
-        ap.error("--rows must be even and --popsize a multiple of it")
-    if not (args.budget_s > 0 and args.sigma > 0 and args.lr > 0):
-        ap.error("--budget-s, --sigma and --lr must be positive")
+    if args.popsize is not None and (args.popsize <= 0 or args.popsize % args.rows):
+        ap.error("--popsize must be a positive multiple of --rows")
+    if args.rows % 2:
+        ap.error("--rows must be even")
+    if not (args.budget_s > 0 and args.budget_env_steps > 0 and args.sigma > 0 and args.lr > 0):
+        ap.error("--budget-s, --budget-env-steps, --sigma and --lr must be positive")
     return args
+
+
+def popsize_of(args, n):
+    """``--popsize``, else pycma's default 4 + ⌊3 ln n⌋ rounded up to a multiple of R."""
+    if args.popsize is not None:
+        return args.popsize
+    r = args.rows
+    return r * math.ceil(evo.default_popsize(n) / r)
 
 
 class Problem:
@@ -159,50 +226,91 @@ class Problem:
 
     def __init__(self, n_params, args, robot, dist, yaw, cluster=mpr.Cluster()):
         shape = SCHEDULE_SHAPES[n_params]
-        base = paper_controller("proposed", model=robot, estimator_gradients=0.0)
-        if shape is not None:
-            from twipjax.control.schedule import uniform_schedule
+        fields, plant = tu.PAPER_FIELDS, args.plant
+        h = args.horizon
+        self.p_bar = jnp.asarray(tu.value_matrix(robot), jnp.float32)
+        if shape == "residual":  # a Controller: its own unconstrained coordinates, raveled
+            from jax.flatten_util import ravel_pytree
 
-            base = base._replace(schedule=uniform_schedule(base, *shape))
-        self.base = f32(base)
-        self.u0 = f32(tu.from_controller(base))
-        self.x0 = np.asarray(tu.flatten(self.u0, tu.PAPER_FIELDS), np.float32)
+            from twipjax.control.residual import residual_controller, residual_params
+
+            law = residual_controller(residual_params(paper_controller(
+                "proposed", model=robot, estimator_gradients=0.0)))
+            law = law.replace(params=f32(law.params))
+            self.base = law
+            x0, unravel = ravel_pytree(law.unconstrain(law.params))
+
+            def to_u(x):
+                return unravel(x)
+
+            def flat(g):
+                return ravel_pytree(g)[0]
+        else:
+            base = paper_controller("proposed", model=robot, estimator_gradients=0.0)
+            if shape is not None:
+                from twipjax.control.schedule import uniform_schedule
+
+                base = base._replace(schedule=uniform_schedule(base, *shape))
+            self.base = f32(base)
+            self.u0 = f32(tu.from_controller(base))
+            x0 = tu.flatten(self.u0, fields)
+
+            def to_u(x):
+                return tu.unflatten(x, fields, self.u0)
+
+            def flat(g):
+                return _flat(g, fields)
+        self.x0 = np.asarray(x0, np.float32)
         if self.x0.size != n_params:
             raise ValueError(f"size {n_params}: the parameterisation has {self.x0.size} numbers")
         self.n = n_params
-        h = args.horizon
-        fields, plant = tu.PAPER_FIELDS, args.plant
-
-        def to_u(x):
-            return tu.unflatten(x, fields, self.u0)
 
         def exact_row(x, idx, seed):
             return tu.batch_loss(to_u(x), idx, self.base, seed, dist, robot, h, h, 0.0, 0.0,
                                  fields=fields, plant=plant, yaw_rate_ref=yaw)
 
-        def smooth_row(x, idx, seed):
+        def smooth_row(x, idx, seed, temperature, friction_t, window, switch, value_on):
+            tr = tu.Truncation(window=window, contact_switch=switch, value=self.p_bar * value_on)
             loss, g, _ = tu.batch_value_and_grad(to_u(x), idx, self.base, seed, dist, robot, h, h,
-                                                 SMOOTH_T, SMOOTH_FRICTION_T, fields=fields,
-                                                 plant=plant, yaw_rate_ref=yaw)
-            return loss, _flat(g, fields)
+                                                 temperature, friction_t, fields=fields,
+                                                 plant=plant, yaw_rate_ref=yaw, truncation=tr)
+            return loss, flat(g)
 
         self.forward = jax.jit(jax.vmap(exact_row, in_axes=(0, 0, None)))
-        self.gradient = jax.jit(jax.vmap(smooth_row, in_axes=(0, 0, None)))
+        # temperatures and the truncation are traced: one compile serves every method
+        self.gradient_fn = jax.jit(jax.vmap(smooth_row, in_axes=(0, 0) + (None,) * 6))
+        self.gradient = self.with_settings()
 
-        host_base = jax.tree.map(np.asarray, self.base)
-
-        def controllers(x):
-            c = tu.to_controller(to_u(x), host_base, fields)._replace(temperature=0.0)
+        def leading_axis(tree):
             # a leading controller axis; the untuned fields stay host arrays (run_chunk reads dt)
-            return jax.tree.map(lambda a: np.asarray(a)[None] if isinstance(a, (np.ndarray, np.generic,
-                                                                                float, int))
-                                else a[None], c)
+            return jax.tree.map(lambda a: np.asarray(a)[None] if isinstance(
+                a, (np.ndarray, np.generic, float, int)) else a[None], tree)
+
+        if shape == "residual":
+            host_law = self.base.replace(params=jax.tree.map(np.asarray, self.base.params))
+
+            def controllers(x):
+                return host_law.replace(params=leading_axis(host_law.constrain(
+                    to_u(x), host_law.params)))
+        else:
+            host_base = jax.tree.map(np.asarray, self.base)
+
+            def controllers(x):
+                return leading_axis(tu.to_controller(to_u(x), host_base, fields)._replace(
+                    temperature=0.0))
 
         self.survival_fn = jax.jit(lambda x, idx: mc.run_chunk(
             idx, HELDOUT_SEED, dist, robot, controllers(x), plant, duration=h * 1e-3)[1])
         self.args = args
         self.es_cache = {}
         self.cluster = cluster
+
+    def with_settings(self, temperature=SMOOTH_T, friction_t=SMOOTH_FRICTION_T, window=0,
+                      switch=False, value=False):
+        """``gradient(X, idx, seed)`` at these temperatures and truncation (all traced)."""
+        settings = (jnp.float32(temperature), jnp.float32(friction_t), jnp.int32(window),
+                    jnp.bool_(switch), jnp.float32(1.0 if value else 0.0))
+        return lambda X, idx, seed: self.gradient_fn(X, idx, seed, *settings)
 
     def rows(self, fn, X, idx, seed):
         """``fn(X, idx, seed)`` over R rows; across N processes each evaluates its block of rows
@@ -260,13 +368,15 @@ def _flat(tree, fields):
 
 
 def run_one(problem: Problem, method, seed, args):
-    """One tuning run under the wall budget: ``(curve, final x, extra log)``."""
+    """One tuning run under the env-step budget (and the wall cap): ``(curve, final x, log)``."""
     r, b, h = args.rows, args.batch, args.horizon
     key = jax.random.PRNGKey(seed)
     x = jnp.asarray(problem.x0)
     counter = {"env": 0, "wall": 0.0, "it": 0}
-    curve, log = [], {"alpha": []} if method == "alpha_order" else {}
-    eval_every = args.budget_s / max(args.evals - 1, 1)
+    blended = method in ("alpha_order", "inverse_variance")
+    curve, log = [], {"alpha": []} if blended else {}
+    budget = args.budget_env_steps
+    eval_every = budget / max(args.evals - 1, 1)
     next_eval = [0.0]
     example = [0]
 
@@ -289,10 +399,24 @@ def run_one(problem: Problem, method, seed, args):
         counter["env"] += ge.env_steps(ge.RolloutCount(forward=X.shape[0]), h, b)
         return v
 
+    gradient_fn = [problem.gradient]
+
     def gradient_rows(X, idx):
-        loss, g = problem.rows(problem.gradient, jnp.asarray(X, jnp.float32), idx, seed)
+        loss, g = problem.rows(gradient_fn[0], jnp.asarray(X, jnp.float32), idx, seed)
         counter["env"] += ge.env_steps(ge.RolloutCount(gradient=X.shape[0]), h, b)
         return loss, g
+
+    def recipe_gradient():
+        """The pathwise gradient at x over ``--recipe-batch`` examples (whole calls of R rows
+        of B examples; the rows' mean)."""
+        calls = max(1, math.ceil(args.recipe_batch / (r * b))) if method in RECIPE_BATCH else 1
+        gs = []
+        for _ in range(calls):
+            _, g = gradient_rows(jnp.broadcast_to(x, (r, problem.n)), batch_rows(r))
+            gs.append(np.asarray(g))
+        g = np.concatenate(gs)
+        ok = np.all(np.isfinite(g), axis=1)
+        return jnp.asarray(g[ok].mean(0) if ok.any() else np.full(problem.n, np.nan), jnp.float32)
 
     def evaluate_population(pop):
         """Exact losses of a population on one example batch, R rows at a time (padded)."""
@@ -312,7 +436,11 @@ def run_one(problem: Problem, method, seed, args):
 
     record(x)
     grad_kind = {"pathwise": "pathwise", "zeroth_order": "zeroth_order",
-                 "alpha_order": "alpha_order"}.get(method)
+                 "alpha_order": "alpha_order", "inverse_variance": "inverse_variance",
+                 "tune_recipe": "recipe", "windowed": "recipe",
+                 "windowed_adaptive": "recipe"}.get(method)
+    truncation = {"window": args.window if method.startswith("windowed") else 0,
+                  "switch": method == "windowed_adaptive", "value": method.startswith("windowed")}
     if grad_kind:
         opt = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(args.lr))
         opt_state = opt.init(x)
@@ -325,25 +453,34 @@ def run_one(problem: Problem, method, seed, args):
         es = problem.es_cache.get(method)
         if es is None:
             es = problem.es_cache[method] = evo.evosax_es(
-                method, np.asarray(x, float), args.sigma * (2 if method == "evosax_cma" else 1),
-                args.popsize, args.lr)
+                method, np.asarray(x, float),
+                args.sigma * (2 if method in ("evosax_cma", "evosax_sep_cma") else 1),
+                popsize_of(args, problem.n), args.lr)
         key, k0 = jax.random.split(key)
         state = es.init(k0)
     next_eval[0] = eval_every
-    while counter["wall"] < args.budget_s:
+    while counter["wall"] < args.budget_s and counter["env"] < budget:
         if args.max_iterations is not None and counter["it"] >= args.max_iterations:
             break
         key, k = jax.random.split(key)
         t0 = time.perf_counter()
         if grad_kind:
-            if grad_kind == "pathwise":
-                idx = batch_rows(r)
-            else:  # antithetic pairs share their examples
-                half = batch_rows(r // 2)
-                idx = jnp.concatenate([half, half])
-            _, g, _, info = ge.estimate(
-                grad_kind, k, x, args.sigma, r, lambda X: forward_rows(X, idx),
-                lambda X: gradient_rows(X, idx))
+            if method in ANNEALED:  # tune.py's schedule over the fraction of the budget spent
+                frac = counter["env"] / budget
+                temps = (ge.anneal(frac, 0.1, 0.01), ge.anneal(frac, 0.02, 0.005))
+                gradient_fn[0] = problem.with_settings(*temps, **truncation)
+                log.setdefault("temperature", []).append(temps[0])
+            if grad_kind == "recipe":
+                g, info = recipe_gradient(), None
+            else:
+                if grad_kind == "pathwise":
+                    idx = batch_rows(r)
+                else:  # antithetic pairs share their examples
+                    half = batch_rows(r // 2)
+                    idx = jnp.concatenate([half, half])
+                _, g, _, info = ge.estimate(
+                    grad_kind, k, x, args.sigma, r, lambda X: forward_rows(X, idx),
+                    lambda X: gradient_rows(X, idx))
             if info is not None:
                 a = float(info.alpha)
                 log["alpha"].append(a if math.isfinite(a) else None)
@@ -369,9 +506,9 @@ def run_one(problem: Problem, method, seed, args):
             dt = float(problem.cluster.allgather(np.float64(dt)).max())
         counter["wall"] += dt
         counter["it"] += 1
-        if counter["wall"] >= next_eval[0] or counter["wall"] >= args.budget_s:
+        if counter["env"] >= next_eval[0] or counter["env"] >= budget:
             record(x)
-            next_eval[0] = counter["wall"] + eval_every
+            next_eval[0] = counter["env"] + eval_every
     if curve[-1]["iteration"] != counter["it"]:
         record(x)
     if method == "pycma_ipop":
@@ -383,6 +520,9 @@ def run_one(problem: Problem, method, seed, args):
 def config_of(args):
     return {"plant": args.plant, "horizon_periods": args.horizon, "batch": args.batch,
             "rows": args.rows, "popsize": args.popsize, "budget_s": args.budget_s,
+            "budget_env_steps": args.budget_env_steps, "window": args.window,
+            "recipe_batch": args.recipe_batch, "anneal": {"limiter": [0.1, 0.01],
+                                                          "friction": [0.02, 0.005]},
             "sigma": args.sigma, "lr": args.lr, "heldout_examples": args.heldout_calls * args.rows
             * args.batch, "heldout_seed": HELDOUT_SEED, "evals": args.evals,
             "smooth_temperature": SMOOTH_T, "smooth_friction_temperature": SMOOTH_FRICTION_T,
@@ -496,7 +636,7 @@ def plots(out, runs, target, paper_loss):
 
     sizes = sorted({r["n_params"] for r in runs})
     methods = [m for m in METHODS if any(r["method"] == m for r in runs)]
-    colors = dict(zip(METHODS, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
+    colors = {m: plt.get_cmap("tab20")(i % 20) for i, m in enumerate(METHODS)}
     for xkey, fname, xlabel in (("env_steps", "loss_vs_env_steps.png", "env-steps"),
                                 ("wall_s", "loss_vs_wall.png", "wall time (s), compile excluded")):
         fig, axes = plt.subplots(1, len(sizes), figsize=(5.2 * len(sizes), 4), squeeze=False)
@@ -560,7 +700,7 @@ def main(argv=None):
         return
     args = parse(argv)
     jax.config.update("jax_enable_x64", False)
-    if any(m in evo.EVOSAX_METHODS for m in args.methods):
+    if any(m in evo.EVOSAX_METHODS for ms in args.size_methods.values() for m in ms):
         why = evo.evosax_available()
         if why:
             raise SystemExit(f"{why}; install the [bench] extra or leave out "
@@ -578,12 +718,13 @@ def main(argv=None):
     device = device_name()
     print(f"device {device}; config {config}", flush=True)
     runs, compiles, paper_loss = [], {}, None
-    todo = [(n, s, m) for n in args.sizes for s in range(args.seeds) for m in args.methods]
+    todo = [(n, s, m) for n in args.sizes for s in range(args.seeds)
+            for m in args.size_methods[n]]
     bar = tqdm(total=len(todo), desc="runs", unit="run")
     for n in args.sizes:
         pending = []
         for s in range(args.seeds):
-            for m in args.methods:
+            for m in args.size_methods[n]:
                 path = runs_dir / f"n{n}_{m}_s{s}.json"
                 if path.exists():
                     rec = read_json(path)
@@ -611,8 +752,9 @@ def main(argv=None):
         # three untimed iterations of each method: its host-side ops compile here (evosax's
         # ask/tell compile twice: the state's pytree types settle after the first tell)
         warm = argparse.Namespace(**{**vars(args), "max_iterations": 3, "budget_s": 1e9,
+                                     "budget_env_steps": 1e18,
                                      "evals": 1})
-        for m in args.methods:
+        for m in args.size_methods[n]:
             run_one(problem, m, 10_000, warm)
         compiles[str(n)]["methods_warmup_s"] = time.perf_counter() - t0
         tqdm.write(f"n = {n}: compiled {compiles[str(n)]}")

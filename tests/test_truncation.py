@@ -24,7 +24,7 @@ from twipjax.optimize import tuning as tu
 ROBOT = paper_robot()
 BASE = paper_controller("proposed", model=ROBOT, estimator_gradients=0.0)
 U0 = tu.from_controller(BASE)
-STEPS = 400
+STEPS = 300
 # a deceleration on ice from the start (every draw the same): the wheels stick and slip
 ICE = mc.Distributions(ice_mu_s=(0.06, 0.06), ice_mu_k_ratio=(0.5, 0.5), patch_start=(-1.0, -1.0),
                        patch_length=(20.0, 20.0), v_start=(1.2, 1.2), v_step=(-1.2, -1.2),
