@@ -68,6 +68,10 @@ from twipjax.optimize import tuning as tu  # noqa: E402
 from twipjax.scenarios import stack  # noqa: E402
 
 CHECKPOINT_SCHEMA = "twipjax.tune_checkpoint"
+METHODS = ("pathwise", "windowed", "windowed_adaptive")
+"""``--method``: the full-horizon pathwise gradient, or windowed backpropagation with the LQR
+terminal value (``tuning.Truncation``), with cuts at stick/slip switches too (adaptive)."""
+DEFAULT_METHOD = "pathwise"
 DT = 1e-3
 FULL_YAW_RATE_REF = (-1.0, 1.0)  # rad/s, --plant full: yaw-rate references (from t_step on)
 
@@ -81,6 +85,10 @@ def parse(argv):
     ap.add_argument("--init", default="paper", choices=("paper",))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--lr", type=float, default=0.05)
+    ap.add_argument("--method", default=DEFAULT_METHOD, choices=METHODS,
+                    help="the gradient estimator (module docstring; default %(default)s)")
+    ap.add_argument("--window", type=int, default=200, metavar="K",
+                    help="--method windowed*: periods per backpropagation window")
     ap.add_argument("--estimator-gradients", default="off", choices=("on", "off"),
                     help="reverse mode through the difference estimators ω̇, θ̈, V̇ (on), or treat "
                          "them as measured constants (off, default: the full pathwise gradient "
@@ -111,10 +119,25 @@ def parse(argv):
         args.check = COMMITTED / "tune_full" / "summary.json"  # --plant full's committed run
     args.steps = args.steps or (6 if args.quick else 150)
     args.batch = args.batch or (2 if args.quick else 32)
-    if args.steps <= 0 or args.batch <= 0 or args.checkpoint_every <= 0:
-        ap.error("--steps, --batch and --checkpoint-every must be positive")
+    if args.steps <= 0 or args.batch <= 0 or args.checkpoint_every <= 0 or args.window <= 0:
+        ap.error("--steps, --batch, --checkpoint-every and --window must be positive")
     return args
 
+
+
+def truncation_of(args, robot):
+    """The training gradient's :class:`~twipjax.optimize.tuning.Truncation` for ``--method``
+    (None for ``pathwise``: the full-horizon gradient, the program of earlier runs)."""
+    if args.method == "pathwise":
+        return None
+    return tu.Truncation(window=args.window, contact_switch=args.method == "windowed_adaptive",
+                         value=jnp.asarray(tu.value_matrix(robot), jnp.float32))
+
+
+def method_config(args) -> dict:
+    """The config entries of ``--method`` (none for the default pathwise: earlier runs' hashes
+    stay valid)."""
+    return {} if args.method == "pathwise" else {"method": args.method, "window": args.window}
 
 
 def schedules(k, total, horizon_steps, quick):
@@ -228,6 +251,7 @@ def main(argv=None):
               "distributions": dist._asdict()}
     if full_plant:
         config.update(plant=args.plant, fields=list(fields), yaw_rate_ref=list(yaw_range))
+    config.update(method_config(args))
     digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16]
     args.out.mkdir(parents=True, exist_ok=True)
     ckpt_path = args.out / "checkpoint.json"
@@ -243,6 +267,14 @@ def main(argv=None):
                                                             steps_sim, steps_sim, 0.0, 0.0,
                                                             fields=fields, plant=args.plant,
                                                             yaw_rate_ref=yaw_range))
+    truncation = truncation_of(args, robot)
+    if truncation is None:  # the checks' program trains too
+        train_value_and_grad = masked_value_and_grad
+    else:  # the training estimator's own program; the checks keep the full pathwise gradient
+        train_value_and_grad = jax.jit(
+            lambda u, idx, horizon, temperature, friction_t, seed: tu.batch_value_and_grad(
+                u, idx, base, seed, dist, robot, steps_sim, horizon, temperature, friction_t,
+                fields=fields, plant=args.plant, yaw_rate_ref=yaw_range, truncation=truncation))
 
     n_fixed = args.batch if quick else 16  # examples in each fixed evaluation batch
     u, opt_state, start, history = u0, optimizer.init(u0), 0, []
@@ -262,8 +294,8 @@ def main(argv=None):
         temperature, friction_t, horizon = schedules(k, args.steps, steps_sim, quick)
         offset = 0 if quick else k * args.batch  # quick: one fixed batch (a deterministic descent)
         idx = jnp.arange(offset, offset + args.batch)
-        loss, grads, dropped = masked_value_and_grad(u, idx, horizon, temperature, friction_t,
-                                                     args.seed)
+        loss, grads, dropped = train_value_and_grad(u, idx, horizon, temperature, friction_t,
+                                                    args.seed)
         dropped = int(dropped)
         u, opt_state, skipped = tu.safe_update(optimizer, loss, grads, opt_state, u)
         finite = not skipped
@@ -516,15 +548,20 @@ def tune_controller(args):
               "seed": args.seed, "lr": args.lr, "quick": quick, "horizon_s": duration,
               "horizon_periods": steps_law, "robot": robot._asdict(),
               "weights": tu.LossWeights()._asdict(), "distributions": dist._asdict(),
-              "plant": args.plant, "yaw_rate_ref": list(yaw_range)}
+              "plant": args.plant, "yaw_rate_ref": list(yaw_range), **method_config(args)}
     digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16]
     args.out.mkdir(parents=True, exist_ok=True)
     ckpt_path = args.out / "checkpoint.json"
 
+    truncation = truncation_of(args, robot)
+    if truncation is not None and abs(law_dt - DT) > 1e-12:
+        raise SystemExit(f"--method {args.method}: the LQR value is per {DT * 1e3:g} ms period; "
+                         f"{spec} runs at {law_dt * 1e3:g} ms")
+
     def flat_value_and_grad(v, idx, horizon, temperature, friction_t, seed):
         loss, grads, dropped = tu.batch_value_and_grad(
             unravel(v), idx, law, seed, dist, robot, steps_law, horizon, temperature, friction_t,
-            plant=args.plant, yaw_rate_ref=yaw_range)
+            plant=args.plant, yaw_rate_ref=yaw_range, truncation=truncation)
         return loss, ravel_pytree(grads)[0], dropped
 
     def make_exact(d, controller, steps, to_u):
