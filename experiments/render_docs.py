@@ -472,10 +472,19 @@ def render_tuning(family: str) -> str:
     doc = load(path)
     commit, date, mach, command = provenance_cells(doc)
     cfg = doc["config"]
+    if cfg.get("budget_env_steps") is not None:
+        budget = (f"a budget of {sci(cfg['budget_env_steps'])} env-steps per run (wall cap "
+                  f"{cfg['budget_s']:g} s), windows of {cfg['window']} periods, tune_recipe's "
+                  f"batch {cfg['recipe_batch']}")
+        pop = ("ES population " + (str(cfg["popsize"]) if cfg["popsize"] else
+                                   "4 + ⌊3 ln n⌋ rounded up to a multiple of the rows"))
+    else:
+        budget = f"{cfg['budget_s']:g} s of wall time per run"
+        pop = f"ES population {cfg['popsize']}"
     lines = [f"`benchmarks/{path.name}`: {mach}, {date}, commit {commit}; command {command}. "
              f"{cfg['plant']} plant, {cfg['horizon_periods']}-period rollouts, {cfg['rows']} rows of "
-             f"{cfg['batch']} examples per call, ES population {cfg['popsize']}, "
-             f"{cfg['heldout_examples']} held-out examples, {cfg['budget_s']:g} s of wall time per run.",
+             f"{cfg['batch']} examples per call, {pop}, "
+             f"{cfg['heldout_examples']} held-out examples, {budget}.",
              "",
              f"Paper controller: held-out exact loss {doc['paper_heldout_exact_loss']:.6f} "
              f"(survival {doc['paper_heldout_survival']:.3f}); target {doc['target_loss']:.6f}.",
@@ -496,6 +505,50 @@ def render_tuning(family: str) -> str:
         em, el = c["best_es_loss_at_budget"]
         no_worse = "yes" if c["gradient_no_worse_at_budget"] else "no"
         lines.append(f"| {n} | {gm} {gl:.4g} | {em} {el:.4g} | {no_worse} |")
+    lines += ["", "| n | best gradient to target (env-steps, wall) | best ES to target (env-steps, "
+              "wall) | ES / gradient env-steps | ES / gradient wall |", "|---|---|---|---|---|"]
+
+    def to_target(best_env, best_wall):
+        if best_env is None:
+            return "none reached"
+        return f"{best_env[0]} {sci(best_env[1])}, {best_wall[0]} {best_wall[1]:.1f} s"
+
+    def ratio(v):
+        return "n/a" if v is None else f"{v:.2f}"
+
+    for n, c in doc["checks"].items():
+        lines.append(f"| {n} | {to_target(c['best_gradient_by_env_steps'], c['best_gradient_by_wall'])}"
+                     f" | {to_target(c['best_es_by_env_steps'], c['best_es_by_wall'])} | "
+                     f"{ratio(c['env_steps_ratio_es_over_gradient'])} | "
+                     f"{ratio(c['wall_ratio_es_over_gradient'])} |")
+    return "\n".join(lines)
+
+
+def render_gradient_diagnostic(_: str = "") -> str:
+    """``gradient_diagnostic.py``'s variance and bias table and its reference split."""
+    path = RESULTS / "gradient_diagnostic" / "gradient_diagnostic.json"
+    if not path.exists():
+        return "not measured"
+    doc = load(path)
+    commit, date, mach, command = provenance_cells(doc)
+    cfg = doc["config"]
+    lines = [f"`experiments/results/gradient_diagnostic/gradient_diagnostic.json`: {mach}, {date}, "
+             f"commit {commit}; command {command}. {cfg['plant']} plant, n = {cfg['n_params']}, "
+             f"{cfg['examples']} examples per estimator, reference {cfg['reference_pairs']} "
+             f"antithetic pairs, σ = {cfg['sigma']:g}.", "",
+             "| H | reference norm | its standard error | pairs with one side fallen | their share "
+             "| the rest |", "|---|---|---|---|---|---|"]
+    for r in doc["reference"]:
+        lines.append(f"| {r['horizon']} | {r['norm']:.3g} | {r['se']:.2g} | "
+                     f"{r['fall_jump_pairs']}/{r['pairs']} | {r['norm_fall_jumps']:.3g} | "
+                     f"{r['norm_without_fall_jumps']:.3g} ± {r['se_without_fall_jumps']:.2g} |")
+    lines += ["", "| H | estimator | variance | bias / norm | cosine | bias / norm, no fall jumps "
+              "| cosine, no fall jumps | (bias² + var/8) |", "|---|---|---|---|---|---|---|---|"]
+    for r in doc["rows"]:
+        lines.append(f"| {r['horizon']} | {r['estimator']} | {r['variance']:.2g} | "
+                     f"{r['relative_bias']:.2f} | {r['cosine_to_reference']:+.2f} | "
+                     f"{r['relative_bias_without_fall_jumps']:.2f} | "
+                     f"{r['cosine_without_fall_jumps']:+.2f} | {r['mse_batch8']:.2g} |")
     return "\n".join(lines)
 
 
@@ -590,6 +643,7 @@ RENDERERS = {
     "tuning": render_tuning,
     "mc_scaling": render_mc_scaling,
     "controller_comparison": render_controller_comparison,
+    "gradient_diagnostic": render_gradient_diagnostic,
 }
 """Renderer of each block kind; a block ``kind:argument`` calls ``RENDERERS[kind](argument)``."""
 

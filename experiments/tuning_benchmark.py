@@ -1,15 +1,16 @@
 """A fair tuning benchmark: gradient estimators against the strongest gradient-free tuners (issue 17).
 
-    python experiments/tuning_benchmark.py --out DIR [--quick] [--sizes 6,51,501] [--seeds 5]
-        [--methods pathwise,zeroth_order,alpha_order,guided_es,pycma_ipop,evosax_cma,evosax_openes]
-        [--budget-s W] [--plant full|longitudinal]
+    python experiments/tuning_benchmark.py --out DIR [--quick] [--sizes 6,51,321,501] [--seeds 5]
+        [--methods M1,M2,...] [--methods-for N=M1,M2 ...] [--budget-env-steps E] [--budget-s W]
+        [--window K] [--recipe-batch 32] [--plant full|longitudinal] [--summarise-only]
         [--coordinator HOST:PORT --num-processes N --process-id I]
 
 Every method tunes the proposed controller from the paper's values, in the same process on the
 same device, on the same loss (``tuning.batch_loss``: the full plant by default, with its
 training distribution: the ice under one wheel in half the examples and a yaw-rate step U(−1, 1)
-rad/s at t_step, as ``tune.py --plant full``), for the same wall-time budget ``W`` per run
-(compile excluded: every jitted function is warmed up before the first run). Sizes: the paper's
+rad/s at t_step, as ``tune.py --plant full``), for the same env-step budget ``E`` per run
+(compile excluded from every wall time: every jitted function is warmed up before the first
+run). Sizes: the paper's
 6 parameters (gains, η*, α) and gain schedules of 2×5 (51) and 10×10 (501) knots
 (``schedule.uniform_schedule`` of the paper's law, so every method starts at the paper's
 controller; ``tuning.flatten``'s n = 5·S·M + 1). Methods (family):
@@ -157,6 +158,10 @@ def parse(argv):
     ap.add_argument("--sigma", type=float, default=0.1, help="smoothing / ES scale (unconstrained)")
     ap.add_argument("--lr", type=float, default=0.05, help="Adam learning rate")
     ap.add_argument("--max-iterations", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--summarise-only", action="store_true",
+                    help="write DIR/tuning.json and the figures from the finished runs in "
+                         "DIR/runs of this configuration (made elsewhere, e.g. on a GPU); run "
+                         "nothing")
     mpr.add_arguments(ap)
     args = ap.parse_args(argv)
     mpr.validate(ap, args)
@@ -718,10 +723,21 @@ def main(argv=None):
     device = device_name()
     print(f"device {device}; config {config}", flush=True)
     runs, compiles, paper_loss = [], {}, None
+    if args.summarise_only:
+        runs = [rec for n in args.sizes for s in range(args.seeds) for m in args.size_methods[n]
+                if (p := runs_dir / f"n{n}_{m}_s{s}.json").exists()
+                and (rec := read_json(p)).get("config_hash") == digest]
+        devices = sorted({r["device"] for r in runs})
+        if not runs or len(devices) != 1 or not (runs_dir / "paper.json").exists():
+            raise SystemExit(f"--summarise-only: {runs_dir} holds {len(runs)} finished runs of "
+                             f"this configuration on {devices or 'no device'} (need at least one, "
+                             "all on one device, and paper.json)")
+        device = devices[0]
+        compiles = {"note": "summarised from runs made elsewhere; compile times not recorded"}
     todo = [(n, s, m) for n in args.sizes for s in range(args.seeds)
             for m in args.size_methods[n]]
-    bar = tqdm(total=len(todo), desc="runs", unit="run")
-    for n in args.sizes:
+    bar = tqdm(total=len(todo), desc="runs", unit="run", disable=args.summarise_only)
+    for n in [] if args.summarise_only else args.sizes:
         pending = []
         for s in range(args.seeds):
             for m in args.size_methods[n]:

@@ -160,3 +160,22 @@ def test_the_residual_size_starts_at_the_paper_law(quick, tmp_path):
     assert rec["curve"][0]["heldout_exact_loss"] == pytest.approx(paper6, rel=1e-4)
     assert rec["curve"][-1]["iteration"] == 1 and all(
         abs(v) < 1e3 for v in rec["final_x"])  # one finite step
+
+
+def test_summarise_only_rebuilds_the_result_from_runs_made_elsewhere(quick, tmp_path):
+    out, env = quick
+    before = json.loads((out / "tuning.json").read_text())
+    _run(out, env, ARGS + ["--summarise-only"])
+    after = json.loads((out / "tuning.json").read_text())
+    def by_run(rows):  # the order of the runs is the order they were read or made
+        return sorted(rows, key=lambda r: (r["n_params"], r["method"], r["seed"]))
+
+    for k in ("runs", "curves"):
+        assert by_run(after[k]) == by_run(before[k]), k
+    for k in ("groups", "checks", "target_loss", "device", "config_hash"):
+        assert after[k] == before[k], k
+    assert "note" in after["compile_s"]
+    res = subprocess.run([sys.executable, str(ROOT / "experiments" / "tuning_benchmark.py"),
+                          "--out", str(tmp_path), *ARGS, "--summarise-only"],
+                         capture_output=True, text=True, env=env, timeout=300)
+    assert res.returncode != 0 and "finished runs" in res.stderr
