@@ -68,10 +68,16 @@ from twipjax.optimize import tuning as tu  # noqa: E402
 from twipjax.scenarios import stack  # noqa: E402
 
 CHECKPOINT_SCHEMA = "twipjax.tune_checkpoint"
-METHODS = ("pathwise", "windowed", "windowed_adaptive")
+METHODS = ("pathwise", "windowed", "windowed_adaptive", "cma")
 """``--method``: the full-horizon pathwise gradient, or windowed backpropagation with the LQR
-terminal value (``tuning.Truncation``), with cuts at stick/slip switches too (adaptive)."""
-DEFAULT_METHOD = "pathwise"
+terminal value (``tuning.Truncation``), with cuts at stick/slip switches too (adaptive); or
+pycma CMA-ES with IPOP restarts on the exact loss (``cma``, :func:`cma_train`)."""
+DEFAULT_METHOD = "auto"
+"""``auto`` resolves, from the tuning benchmark (``benchmarks/tuning_cpu.json``), to the family
+that reached the target first at the run's size: ``cma`` on the paper path (6 parameters, 8 with
+the yaw gains; CMA-ES reached the target on 5/5 seeds in fewer env-steps than any gradient
+method there), ``windowed_adaptive`` with ``--controller`` (the only method that reached the
+target on the 321-parameter residual law, and the most reliable one at 51 and 501)."""
 DT = 1e-3
 FULL_YAW_RATE_REF = (-1.0, 1.0)  # rad/s, --plant full: yaw-rate references (from t_step on)
 
@@ -85,8 +91,9 @@ def parse(argv):
     ap.add_argument("--init", default="paper", choices=("paper",))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--lr", type=float, default=0.05)
-    ap.add_argument("--method", default=DEFAULT_METHOD, choices=METHODS,
-                    help="the gradient estimator (module docstring; default %(default)s)")
+    ap.add_argument("--method", default=DEFAULT_METHOD, choices=("auto",) + METHODS,
+                    help="the tuner (module docstring; default %(default)s: cma on the paper "
+                         "path, windowed_adaptive with --controller)")
     ap.add_argument("--window", type=int, default=200, metavar="K",
                     help="--method windowed*: periods per backpropagation window")
     ap.add_argument("--estimator-gradients", default="off", choices=("on", "off"),
@@ -117,6 +124,8 @@ def parse(argv):
                          "with --controller")
     if args.check == COMMITTED / "tune" / "summary.json" and args.plant == "full":
         args.check = COMMITTED / "tune_full" / "summary.json"  # --plant full's committed run
+    if args.method == "auto":
+        args.method = "windowed_adaptive" if args.controller else "cma"
     args.steps = args.steps or (6 if args.quick else 150)
     args.batch = args.batch or (2 if args.quick else 32)
     if args.steps <= 0 or args.batch <= 0 or args.checkpoint_every <= 0 or args.window <= 0:
@@ -125,10 +134,62 @@ def parse(argv):
 
 
 
+def cma_train(args, x0, loss, env_per_step, ckpt_path, digest):
+    """``--method cma``: pycma CMA-ES with its default population and IPOP restarts
+    (``evolution.pycma_ipop``, σ₀ 0.2, seed ``--seed``) from ``x0`` on the exact loss, each
+    generation on the next training batch (quick: the fixed one), until the run's env-step budget
+    (``--steps`` × one gradient step's, the same-budget rule of the CMA-ES baseline) is spent.
+    Returns ``(the search mean as float32, history)``, or ``(None, history)`` when stopped by
+    ``--stop-after`` (generations). The checkpoint holds every generation's fitness; a resume
+    replays them through ask/tell (pycma is deterministic from its seed), so the search state is
+    restored exactly without storing pycma's objects."""
+    from twipjax.optimize import evolution as evo
+
+    es = evo.pycma_ipop(np.asarray(x0, float), 0.2, args.seed)
+    state = es.init(None)
+    history, start = [], 0
+    if args.resume and ckpt_path.exists():
+        _, _, start, history = read_checkpoint(ckpt_path, digest, ())
+        for h in history:  # replay: the same populations, told the same fitness
+            pop, state = es.ask(None, state)
+            state = es.tell(pop, np.asarray(h["fitness"]), state)
+        if stopped_at_resume(args, start):
+            return None, history
+
+    def save_checkpoint(step):
+        write_checkpoint(ckpt_path, digest, step, np.asarray(es.mean(state)).tolist(), (),
+                         history)
+
+    budget = args.steps * env_per_step
+    used = sum(h["popsize"] for h in history) * env_per_step
+    gen = start
+    bar = tqdm(total=budget, initial=used, desc="tune cma", unit="env-step")
+    while used < budget:
+        pop, state = es.ask(None, state)
+        idx = jnp.arange(args.batch) if args.quick else jnp.arange(gen * args.batch,
+                                                                   (gen + 1) * args.batch)
+        f = [float(loss(jnp.asarray(x, jnp.float32), idx)) for x in pop]
+        f = [v if math.isfinite(v) else 1e6 for v in f]
+        state = es.tell(pop, np.asarray(f), state)
+        used += len(pop) * env_per_step
+        history.append({"step": gen, "loss": float(min(f)), "mean_loss": float(np.mean(f)),
+                        "skipped": False, "popsize": len(pop), "restarts": state.restarts,
+                        "env_steps": used, "fitness": f})
+        bar.update(len(pop) * env_per_step)
+        bar.set_postfix(best=f"{min(f):.4g}", popsize=len(pop))
+        if finish_step(args, gen, True, 0, save_checkpoint):
+            return None, history
+        gen += 1
+    bar.close()
+    save_checkpoint(gen)
+    return jnp.asarray(es.mean(state), jnp.float32), history
+
+
 def truncation_of(args, robot):
     """The training gradient's :class:`~twipjax.optimize.tuning.Truncation` for ``--method``
-    (None for ``pathwise``: the full-horizon gradient, the program of earlier runs)."""
-    if args.method == "pathwise":
+    (None for ``pathwise``, the full-horizon gradient, the program of earlier runs, and for
+    ``cma``, which takes no gradient)."""
+    if args.method in ("pathwise", "cma"):
         return None
     return tu.Truncation(window=args.window, contact_switch=args.method == "windowed_adaptive",
                          value=jnp.asarray(tu.value_matrix(robot), jnp.float32))
@@ -137,7 +198,9 @@ def truncation_of(args, robot):
 def method_config(args) -> dict:
     """The config entries of ``--method`` (none for the default pathwise: earlier runs' hashes
     stay valid)."""
-    return {} if args.method == "pathwise" else {"method": args.method, "window": args.window}
+    if args.method in ("pathwise", "cma"):
+        return {} if args.method == "pathwise" else {"method": "cma"}
+    return {"method": args.method, "window": args.window}
 
 
 def schedules(k, total, horizon_steps, quick):
@@ -278,7 +341,7 @@ def main(argv=None):
 
     n_fixed = args.batch if quick else 16  # examples in each fixed evaluation batch
     u, opt_state, start, history = u0, optimizer.init(u0), 0, []
-    if args.resume and ckpt_path.exists():
+    if args.resume and ckpt_path.exists() and args.method != "cma":  # cma_train resumes its own
         flat, opt_state, start, history = read_checkpoint(ckpt_path, digest, opt_state)
         u = tu.unflatten(jnp.asarray(flat, jnp.float32))
         if stopped_at_resume(args, start):
@@ -288,30 +351,43 @@ def main(argv=None):
         write_checkpoint(ckpt_path, digest, step, tu.flatten(u).tolist(), opt_state, history)
 
     env_per_step = args.batch * steps_sim
-    t_train = time.time()
-    bar = tqdm(range(start, args.steps), initial=start, total=args.steps, desc="tune", unit="step")
-    for k in bar:
-        temperature, friction_t, horizon = schedules(k, args.steps, steps_sim, quick)
-        offset = 0 if quick else k * args.batch  # quick: one fixed batch (a deterministic descent)
-        idx = jnp.arange(offset, offset + args.batch)
-        loss, grads, dropped = train_value_and_grad(u, idx, horizon, temperature, friction_t,
-                                                    args.seed)
-        dropped = int(dropped)
-        u, opt_state, skipped = tu.safe_update(optimizer, loss, grads, opt_state, u)
-        finite = not skipped
-        ctrl = tu.to_controller(u, base, fields)
-        history.append({"step": k, "loss": float(loss) if finite else None, "skipped": not finite,
-                        "dropped_examples": dropped,
-                        "temperature": temperature, "horizon_s": horizon * DT,
-                        "env_steps": (k + 1) * env_per_step,
-                        "eta_threshold": float(ctrl.eta_threshold), "alpha": float(ctrl.alpha),
-                        "gains": np.asarray(ctrl.gains).tolist(),
-                        **({"yaw_gains": np.asarray(ctrl.yaw_gains).tolist()} if full_plant else {})})
-        bar.set_postfix(loss=f"{float(loss):.4g}", eta=f"{float(ctrl.eta_threshold):.3f}",
-                        alpha=f"{float(ctrl.alpha):.3f}")
-        if finish_step(args, k, finite, dropped, save_checkpoint):
+    if args.method == "cma":
+        t_train = time.time()
+        x, history = cma_train(
+            args, tu.flatten(u0, fields),
+            lambda v, idx: exact_loss(tu.unflatten(v, fields, u0), idx, args.seed),
+            env_per_step, ckpt_path, digest)
+        if x is None:
             return
-    bar.close()
+        u = tu.unflatten(x, fields, u0)
+    else:
+        t_train = time.time()
+        bar = tqdm(range(start, args.steps), initial=start, total=args.steps, desc="tune",
+                   unit="step")
+        for k in bar:
+            temperature, friction_t, horizon = schedules(k, args.steps, steps_sim, quick)
+            offset = 0 if quick else k * args.batch  # quick: one fixed batch (a deterministic
+            # descent)
+            idx = jnp.arange(offset, offset + args.batch)
+            loss, grads, dropped = train_value_and_grad(u, idx, horizon, temperature, friction_t,
+                                                        args.seed)
+            dropped = int(dropped)
+            u, opt_state, skipped = tu.safe_update(optimizer, loss, grads, opt_state, u)
+            finite = not skipped
+            ctrl = tu.to_controller(u, base, fields)
+            history.append({"step": k, "loss": float(loss) if finite else None,
+                            "skipped": not finite, "dropped_examples": dropped,
+                            "temperature": temperature, "horizon_s": horizon * DT,
+                            "env_steps": (k + 1) * env_per_step,
+                            "eta_threshold": float(ctrl.eta_threshold),
+                            "alpha": float(ctrl.alpha), "gains": np.asarray(ctrl.gains).tolist(),
+                            **({"yaw_gains": np.asarray(ctrl.yaw_gains).tolist()}
+                               if full_plant else {})})
+            bar.set_postfix(loss=f"{float(loss):.4g}", eta=f"{float(ctrl.eta_threshold):.3f}",
+                            alpha=f"{float(ctrl.alpha):.3f}")
+            if finish_step(args, k, finite, dropped, save_checkpoint):
+                return
+        bar.close()
     train_time = time.time() - t_train
     tuned = tu.to_controller(u, base, fields)._replace(temperature=0.0)
     paper = base
@@ -402,9 +478,14 @@ def main(argv=None):
         jax.config.update("jax_enable_x64", False)
 
     # CMA-ES baseline with the same simulation budget ----------------------------------------------
-    xbest, cma_history = cma_baseline(
-        args, tu.flatten(u0, tu.PAPER_FIELDS), env_per_step,
-        lambda x, idx: exact_loss(tu.unflatten(x, tu.PAPER_FIELDS, u0), idx, args.seed))
+    if args.method == "cma":  # the tuned point is CMA-ES's: no second run of it
+        xbest = jnp.asarray(tu.flatten(u, tu.PAPER_FIELDS), jnp.float32)
+        cma_history = [{"env_steps": h["env_steps"], "best_loss": h["loss"],
+                        "mean_loss": h["mean_loss"]} for h in history]
+    else:
+        xbest, cma_history = cma_baseline(
+            args, tu.flatten(u0, tu.PAPER_FIELDS), env_per_step,
+            lambda x, idx: exact_loss(tu.unflatten(x, tu.PAPER_FIELDS, u0), idx, args.seed))
     cma_best = tu.unflatten(xbest, tu.PAPER_FIELDS, u0)
     monitor = jnp.arange(20_000, 20_000 + n_fixed)
     monitor_losses = {
@@ -516,6 +597,10 @@ def tune_controller(args):
     from twipjax.control.controller import paper_law
     from twipjax.control.interface import stack_params
 
+    if args.method == "cma":
+        raise SystemExit("--method cma belongs to the paper path; with --controller, tune.py "
+                         "runs a same-budget CMA-ES on the law's coordinates as its baseline "
+                         "(summary.json's cma_es_best)")
     ((spec, loaded),) = user_laws.load(args.controller)
     robot = load_robot(args.robot)
     quick = args.quick

@@ -36,7 +36,8 @@ KILL_SEED = int(os.environ.get("TWIPJAX_KILL_SEED", "2026"))
 # emitters, which enter the cache key, for their device-count check.)
 MC_ARGS = ["--samples", "100", "--chunk-size", "32", "--duration", "0.5", "--no-figures",
            "--seed", "5"]
-TUNE_ARGS = ["--quick", "--steps", "4", "--batch", "2", "--stop-after", "4", "--checkpoint-every", "1"]
+TUNE_ARGS = ["--quick", "--method", "pathwise", "--steps", "4", "--batch", "2", "--stop-after", "4",
+             "--checkpoint-every", "1"]
 
 
 @pytest.fixture(scope="module")

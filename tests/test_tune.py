@@ -69,7 +69,8 @@ def test_nan_gradient_skips_the_update():
 
 
 def _tune(out, *extra):
-    cmd = [sys.executable, str(ROOT / "experiments" / "tune.py"), "--quick", "--out", str(out), *extra]
+    cmd = [sys.executable, str(ROOT / "experiments" / "tune.py"), "--quick", "--method", "pathwise",
+           "--out", str(out), *extra]
     return subprocess.run(cmd, capture_output=True, text=True, check=True)
 
 

@@ -67,8 +67,8 @@ def test_tune_script_on_the_full_plant_tunes_and_freezes_the_yaw_gains(tmp_path)
     tuned law also scored with the paper's yaw gains."""
     out = tmp_path / "full"
     subprocess.run([sys.executable, str(ROOT / "experiments" / "tune.py"), "--quick", "--plant",
-                    "full", "--steps", "2", "--out", str(out)], check=True, capture_output=True,
-                   text=True)
+                    "full", "--method", "pathwise", "--steps", "2", "--out", str(out)], check=True,
+                   capture_output=True, text=True)
     s = json.loads((out / "summary.json").read_text())
     cfg = s["config"]
     assert cfg["plant"] == "full" and cfg["fields"] == list(tu.FULL_FIELDS)

@@ -28,12 +28,18 @@ def _step(out, *extra):
 def test_parse_and_truncation_of_each_method(tmp_path):
     robot = paper_robot()
     args = tune.parse(["--out", str(tmp_path)])
-    assert args.method == tune.DEFAULT_METHOD and args.window == 200
+    # the measured winners: CMA-ES at the paper path's 6 parameters, the adaptive windows for a
+    # user law (--controller)
+    assert tune.DEFAULT_METHOD == "auto" and args.method == "cma" and args.window == 200
+    assert tune.parse(["--out", str(tmp_path), "--controller",
+                       "twipjax.control.residual:RESIDUAL"]).method == "windowed_adaptive"
     for method in tune.METHODS:
         a = tune.parse(["--out", str(tmp_path), "--method", method, "--window", "50"])
         tr = tune.truncation_of(a, robot)
         if method == "pathwise":
             assert tr is None and tune.method_config(a) == {}  # earlier runs' hashes hold
+        elif method == "cma":
+            assert tr is None and tune.method_config(a) == {"method": "cma"}
         else:
             assert tr.window == 50 and tr.contact_switch == (method == "windowed_adaptive")
             assert tr.value.shape == (4, 4) and float(tr.value[0, 0]) > 0
@@ -53,3 +59,16 @@ def test_windowed_training_takes_another_step_from_the_same_loss(tmp_path):
     assert b["history"][0]["loss"] == pytest.approx(a["history"][0]["loss"], rel=2e-4)
     assert not np.allclose(a["params"], b["params"], rtol=0, atol=1e-7)
     assert a["config_hash"] != b["config_hash"]  # a resume across methods is refused
+
+
+def test_cma_method_resumes_by_replaying_its_generations(tmp_path):
+    full = _step(tmp_path / "full", "--method", "cma", "--steps", "40", "--stop-after", "3")
+    _step(tmp_path / "cut", "--method", "cma", "--steps", "40", "--stop-after", "1")
+    resumed = _step(tmp_path / "cut", "--method", "cma", "--steps", "40", "--stop-after", "3",
+                    "--resume")
+    assert full["step"] == resumed["step"] == 3
+    # replaying the stored fitness restores pycma's state: the same populations, bit for bit
+    assert resumed["history"] == full["history"] and resumed["params"] == full["params"]
+    assert [h["popsize"] for h in full["history"]] == [9, 9, 9]  # 4 + ⌊3 ln 6⌋
+    assert full["history"][0]["env_steps"] == 9 * 2 * 1500  # quick: batch 2, 1500 periods
+    assert full["params"] != full["history"][0]["fitness"]
