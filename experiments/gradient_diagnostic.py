@@ -334,15 +334,15 @@ def plot(path, result):
             names.append(r["estimator"])
     fig, axes = plt.subplots(1, 4, figsize=(20, 4.4))
     ref = {r["horizon"]: r for r in result["reference"]}
-    for name in names:
+    cmap = plt.get_cmap("tab20")
+    for i, name in enumerate(names):
         rs = sorted((r for r in rows if r["estimator"] == name), key=lambda r: r["horizon"])
         hs = [r["horizon"] for r in rs]
-        style = "--" if name in ("zeroth_order", "first_order") else "-"
-        axes[0].plot(hs, [r["variance"] for r in rs], style, marker="o", label=name)
-        axes[1].plot(hs, [max(r["relative_bias"], 1e-3) for r in rs], style, marker="o",
-                     label=name)
-        axes[2].plot(hs, [r["mse_batch8"] / ref[h]["norm"] ** 2 for r, h in zip(rs, hs)], style,
-                     marker="o", label=name)
+        kw = dict(ls="--" if name in ("zeroth_order", "first_order") else "-",
+                  marker="osD^v<>ph*xP"[i % 11], color=cmap(i % 20), label=name)
+        axes[0].plot(hs, [r["variance"] for r in rs], **kw)
+        axes[1].plot(hs, [max(r["relative_bias"], 1e-3) for r in rs], **kw)
+        axes[2].plot(hs, [r["mse_batch8"] / ref[h]["norm"] ** 2 for r, h in zip(rs, hs)], **kw)
     axes[0].set(xscale="log", yscale="log", xlabel="horizon H (periods)",
                 ylabel="per-example variance (trace)", title="variance")
     axes[1].set(xscale="log", yscale="log", xlabel="horizon H (periods)",

@@ -22,6 +22,8 @@ import re
 import sys
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "experiments" / "results"
 BENCHMARKS = ROOT / "benchmarks"
@@ -524,6 +526,51 @@ def render_tuning(family: str) -> str:
     return "\n".join(lines)
 
 
+def render_tuning_long(family: str) -> str:
+    """The ES baselines run 10x longer at the largest size (``tuning_<family>_es_long.json``)
+    against the main file's target and its best gradient method there."""
+    main_path = BENCHMARKS / TUNING_FILES[family]
+    path = BENCHMARKS / f"tuning_{family}_es_long.json"
+    if not (path.exists() and main_path.exists()):
+        return f"{family.upper()}: not measured."
+    main, doc = load(main_path), load(path)
+    commit, date, mach, command = provenance_cells(doc)
+    target = main["target_loss"]
+    n = max(r["n_params"] for r in doc["curves"])
+    grad = main["checks"][str(n)]
+    lines = [f"`benchmarks/{path.name}`: {mach}, {date}, commit {commit}; command {command}. "
+             f"n = {n}, a budget of {sci(doc['config']['budget_env_steps'])} env-steps per run; "
+             f"held-out loss against `{main_path.name}`'s target {target:.6f}.", "",
+             "| method | reached | median env-steps to target | median wall to target (s) | "
+             "median best held-out loss | env-steps ratio to the best gradient | wall ratio |",
+             "|---|---|---|---|---|---|---|"]
+    g_env = grad["best_gradient_by_env_steps"]
+    g_wall = grad["best_gradient_by_wall"]
+    for m in sorted({c["method"] for c in doc["curves"]}):
+        curves = [c["curve"] for c in doc["curves"] if c["method"] == m]
+        hits = [next((p for p in c if p["heldout_exact_loss"] <= target), None) for c in curves]
+        env = float(np.median([h["env_steps"] if h else np.inf for h in hits]))
+        wall = float(np.median([h["wall_s"] if h else np.inf for h in hits]))
+        best = float(np.median([min(p["heldout_exact_loss"] for p in c) for c in curves]))
+        reached = sum(h is not None for h in hits)
+        if np.isfinite(env):
+            env_s, wall_s = sci(env), f"{wall:.1f}"
+            r_env = f"{env / g_env[1]:.1f}" if g_env else "n/a"
+            r_wall = f"{wall / g_wall[1]:.1f}" if g_wall else "n/a"
+        else:
+            budget = doc["config"]["budget_env_steps"]
+            env_s, wall_s = f"not reached in {sci(budget)}", "not reached"
+            r_env = f"> {budget / g_env[1]:.1f}" if g_env else "n/a"
+            r_wall = "n/a"
+        lines.append(f"| {m} | {reached}/{len(curves)} | {env_s} | {wall_s} | {best:.4g} | "
+                     f"{r_env} | {r_wall} |")
+    if g_env:
+        lines += ["", f"Best gradient method at n = {n} in `{main_path.name}`: {g_env[0]}, median "
+                  f"{sci(g_env[1])} env-steps to the target; fastest by wall time: {g_wall[0]}, "
+                  f"{g_wall[1]:.1f} s."]
+    return "\n".join(lines)
+
+
 def render_gradient_diagnostic(_: str = "") -> str:
     """``gradient_diagnostic.py``'s variance and bias table and its reference split."""
     path = RESULTS / "gradient_diagnostic" / "gradient_diagnostic.json"
@@ -644,6 +691,7 @@ RENDERERS = {
     "mc_scaling": render_mc_scaling,
     "controller_comparison": render_controller_comparison,
     "gradient_diagnostic": render_gradient_diagnostic,
+    "tuning_long": render_tuning_long,
 }
 """Renderer of each block kind; a block ``kind:argument`` calls ``RENDERERS[kind](argument)``."""
 

@@ -230,13 +230,16 @@ def test_guide_python_runs_and_holds(monkeypatch, capsys):
     assert float(ns["traj"].info["gate"].min()) < 0.5  # the traction layer acted on the ice
     ns = run_blocks(DOCS / "robot.md", {})
     assert ns["robot"].m_body == 12.0 and ns["path"].exists()
+    ns = run_blocks(DOCS / "guide" / "tuning.md", {})
+    assert ns["truncation"].window == 200 and int(ns["dropped"]) == 0  # the windowed gradient
     capsys.readouterr()
 
 
 def test_every_page_with_python_is_run():
     """A page that gains a python block must be added to the tests above."""
     run = {"README.md", "docs/guide/models.md", "docs/guide/linear.md", "docs/guide/sensing.md",
-           "docs/guide/frozen.md", "docs/guide/controllers.md", "docs/robot.md"}
+           "docs/guide/frozen.md", "docs/guide/controllers.md", "docs/robot.md",
+           "docs/guide/tuning.md"}
     with_python = {str(p.relative_to(ROOT)) for p in PAGES if python_blocks(p)}
     assert with_python == run
 
