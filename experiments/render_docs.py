@@ -559,9 +559,11 @@ def render_tuning_long(family: str) -> str:
             r_wall = f"{wall / g_wall[1]:.1f}" if g_wall else "n/a"
         else:
             budget = doc["config"]["budget_env_steps"]
-            env_s, wall_s = f"not reached in {sci(budget)}", "not reached"
+            run_wall = float(np.median([c[-1]["wall_s"] for c in curves]))
+            env_s = f"not reached in {sci(budget)}"
+            wall_s = f"not reached in {run_wall:.0f}"
             r_env = f"> {budget / g_env[1]:.1f}" if g_env else "n/a"
-            r_wall = "n/a"
+            r_wall = f"> {run_wall / g_wall[1]:.1f}" if g_wall else "n/a"
         lines.append(f"| {m} | {reached}/{len(curves)} | {env_s} | {wall_s} | {best:.4g} | "
                      f"{r_env} | {r_wall} |")
     if g_env:

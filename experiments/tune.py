@@ -1,11 +1,18 @@
 """Gradient tuning of the proposed controller's gains, η* and α, validated on the exact law.
 
-    python experiments/tune.py --out DIR [--steps K] [--batch B] [--robot robot.json]
+    python experiments/tune.py --out DIR [--method auto|cma|windowed_adaptive|windowed|pathwise]
+        [--window K] [--steps K] [--batch B] [--robot robot.json]
         [--init paper] [--seed S] [--resume] [--quick] [--plant longitudinal|full]
     python experiments/tune.py --controller module:object --out DIR [--steps K] [--batch B]
         [--seed S] [--lr LR] [--resume] [--checkpoint-every K] [--quick] [--plant ...]
 
-Trains on the smooth relaxation (limiter temperature annealed 0.1 -> 0.01, smooth friction) over
+``--method`` picks the tuner (default ``auto``: ``cma`` on the paper path, ``windowed_adaptive``
+with ``--controller``, the winners of ``benchmarks/tuning_cpu.json`` at those sizes):
+``pathwise`` is the full-horizon gradient of the smooth loss; ``windowed`` cuts its backward pass
+every ``--window`` periods and adds the LQR terminal value there (``tuning.Truncation``);
+``windowed_adaptive`` also cuts at every stick/slip switch; ``cma`` is pycma CMA-ES with IPOP
+restarts on the exact loss at the same env-step budget (:func:`cma_train`). The gradient methods
+train on the smooth relaxation (limiter temperature annealed 0.1 -> 0.01, smooth friction) over
 batches of Monte-Carlo surfaces with optax Adam and global-norm clipping, checkpointing atomically
 every few steps with a SHA-256 (``--resume`` continues bit for bit, however often the run was
 killed; a damaged checkpoint is refused). A NaN loss or gradient skips the update and

@@ -153,8 +153,32 @@ def test_renderers_format_as_documented():
 def test_a_missing_benchmark_is_shown_as_not_measured(tmp_path, monkeypatch):
     monkeypatch.setattr(render_docs, "BENCHMARKS", tmp_path)
     for kind in ("bench_runs", "bench_closed_loop", "bench_gradient", "bench_other", "bench_latency",
-                 "tuning", "mc_scaling"):
+                 "tuning", "mc_scaling", "tuning_long"):
         assert "not measured" in render_docs.render_block(f"{kind}:gpu"), kind
+
+
+def test_the_long_es_table_reads_the_main_target(tmp_path, monkeypatch):
+    monkeypatch.setattr(render_docs, "BENCHMARKS", tmp_path)
+    main = {"target_loss": 0.5, "checks": {"501": {
+        "best_gradient_by_env_steps": ["windowed", 1000.0], "best_gradient_by_wall": ["windowed", 2.0]}}}
+
+    def curve(losses):
+        return [{"env_steps": 4000 * i, "wall_s": 8.0 * i, "heldout_exact_loss": v}
+                for i, v in enumerate(losses)]
+
+    long = {"config": {"budget_env_steps": 20000.0}, "provenance": {}, "curves": [
+        {"method": "es_a", "n_params": 501, "seed": s, "curve": curve([1.0, 0.7, 0.45, 0.4])}
+        for s in range(3)] + [{"method": "es_b", "n_params": 501, "seed": 0,
+                               "curve": curve([1.0, 0.9, 0.8])}]}
+    (tmp_path / "tuning_cpu.json").write_text(json.dumps(main))
+    (tmp_path / "tuning_cpu_es_long.json").write_text(json.dumps(long))
+    text = render_docs.render_block("tuning_long:cpu")
+    # es_a first reaches 0.5 at 8000 env-steps, 16 s: 8x and 8x the gradient's 1000 and 2 s
+    assert "| es_a | 3/3 | 8.00e3 | 16.0 | 0.4 | 8.0 | 8.0 |" in text
+    # es_b never does: the ratio is bounded by the budget over the gradient's env-steps
+    # (and the wall ratio by its whole run's wall time over the gradient's)
+    assert "| es_b | 0/1 | not reached in 2.00e4 | not reached in 16 | 0.8 | > 20.0 | > 8.0 |" \
+        in text
 
 
 def test_docstrings_render_as_markdown():
