@@ -250,6 +250,8 @@ def test_anneal_is_geometric_from_start_to_end():
         ge.anneal(0.5, 0.1, 0.0)
     with pytest.raises(ValueError, match="anneal"):
         ge.anneal(0.5, -0.1, 0.01)
+    with pytest.raises(ValueError, match="anneal"):
+        ge.anneal(0.5, 0.0, 0.01)  # a zero start has no geometric path either
 
 
 # --- windowed backpropagation on a linear-quadratic problem with a known gradient -------------
