@@ -72,10 +72,15 @@ def test_no_cut_is_the_plain_loss_and_gradient(loss_and_grad):
     f, plain = loss_and_grad
     l0, g0 = plain(ICE)
     l1, g1 = f(ICE, 0, False, 1.0)  # a value matrix but no cut: nothing is added
-    assert float(l1) == float(l0)
+    # two programs (with and without the cut machinery): XLA may round their last bit apart
+    # (measured 2.2e-16 relative in a clean-clone run)
+    np.testing.assert_allclose(float(l1), float(l0), rtol=1e-12)
     np.testing.assert_allclose(_flat(g1), _flat(g0), rtol=1e-12, atol=0)
     l2, g2 = f(ICE, STEPS + 10, False, 1.0)  # one window longer than the rollout
     np.testing.assert_allclose(_flat(g2), _flat(g0), rtol=1e-12, atol=0)
+    # a window ending on the horizon's last period: no cut (and no value) beyond the horizon
+    _, g3 = f(ICE, STEPS, False, 1.0)
+    np.testing.assert_allclose(_flat(g3), _flat(g0), rtol=1e-12, atol=0)
 
 
 def test_windows_and_values_change_the_gradient_not_the_loss(loss_and_grad):
