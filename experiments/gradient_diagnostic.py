@@ -60,7 +60,7 @@ SCHEMA = "twipjax.gradient_diagnostic"
 VERSION = 1
 SMOOTH = (0.05, 0.01)  # the benchmark's pathwise temperatures (limiter, friction)
 COLD = (0.01, 0.005)  # the annealing's end point
-FULL_YAW_RATE_REF = (-1.0, 1.0)
+FULL_YAW_RATE_REF = mc.FULL_PLANT_YAW_RATE_REF  # rad/s, --plant full: yaw-rate references
 
 
 def parse(argv):

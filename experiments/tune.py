@@ -86,7 +86,7 @@ the yaw gains; CMA-ES reached the target on 5/5 seeds in fewer env-steps than an
 method there), ``windowed_adaptive`` with ``--controller`` (the only method that reached the
 target on the 321-parameter residual law, and the most reliable one at 51 and 501)."""
 DT = 1e-3
-FULL_YAW_RATE_REF = (-1.0, 1.0)  # rad/s, --plant full: yaw-rate references (from t_step on)
+FULL_YAW_RATE_REF = mc.FULL_PLANT_YAW_RATE_REF  # rad/s, --plant full: yaw-rate references
 
 
 def parse(argv):

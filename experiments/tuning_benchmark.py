@@ -124,7 +124,7 @@ SCHEDULE_SHAPES = {6: None, 51: (2, 5), 321: "residual", 501: (10, 10)}
 """n_params -> (speed knots, friction knots) of the gain schedule; 6: the constant law; 321: the
 learned residual law (``twipjax.control.residual.RESIDUAL``: the paper's law plus an MLP of 321
 weights, starting at exactly the paper's law)."""
-FULL_YAW_RATE_REF = (-1.0, 1.0)  # rad/s, as tune.py --plant full
+FULL_YAW_RATE_REF = mc.FULL_PLANT_YAW_RATE_REF  # rad/s, --plant full: yaw-rate references
 HELDOUT_SEED = 10_000
 NONFINITE_LOSS = 1e9
 """Recorded for a held-out loss that is not finite (a diverged rollout; JSON has no inf)."""

@@ -73,6 +73,10 @@ PLANTS = ("longitudinal", "full", "mjx")
 FULL_PLANT_ONE_WHEEL_PROB = 0.5
 """The studies' share of samples with the ice under one wheel on the full plant (``--plant full``
 in ``monte_carlo.py`` and ``tune.py``), unless ``one_wheel_prob`` is set."""
+FULL_PLANT_YAW_RATE_REF = (-1.0, 1.0)
+"""rad/s: the uniform range of the yaw-rate reference step (from each sample's t_step on) of the
+tuning runs on the full plant (``tune.py --plant full``, the tuning benchmark, the gradient
+diagnostic)."""
 SCENARIOS = ("random", "acceleration", "deceleration", "solo_wheel")
 
 
