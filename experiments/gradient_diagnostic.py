@@ -53,14 +53,12 @@ from _common import f32, provenance  # noqa: E402
 from twipjax.control.controller import paper_controller  # noqa: E402
 from twipjax.dynamics.params import paper_robot  # noqa: E402
 from twipjax.jsonio import atomic_write_json, read_json  # noqa: E402
-from twipjax.optimize import monte_carlo as mc  # noqa: E402
 from twipjax.optimize import tuning as tu  # noqa: E402
 
 SCHEMA = "twipjax.gradient_diagnostic"
 VERSION = 1
 SMOOTH = (0.05, 0.01)  # the benchmark's pathwise temperatures (limiter, friction)
 COLD = (0.01, 0.005)  # the annealing's end point
-FULL_YAW_RATE_REF = mc.FULL_PLANT_YAW_RATE_REF  # rad/s, --plant full: yaw-rate references
 
 
 def parse(argv):
@@ -129,11 +127,7 @@ def main(argv=None):
     args = parse(sys.argv[1:] if argv is None else argv)
     jax.config.update("jax_enable_x64", False)
     robot = paper_robot()
-    dist = mc.Distributions()
-    yaw = (0.0, 0.0)
-    if args.plant == "full":
-        dist = dist._replace(one_wheel_prob=mc.FULL_PLANT_ONE_WHEEL_PROB)
-        yaw = FULL_YAW_RATE_REF
+    dist, yaw = tu.training_distribution(args.plant)
     base = f32(paper_controller("proposed", model=robot, estimator_gradients=0.0))
     u0 = f32(tu.from_controller(base))
     fields = tu.PAPER_FIELDS

@@ -86,7 +86,6 @@ the yaw gains; CMA-ES reached the target on 5/5 seeds in fewer env-steps than an
 method there), ``windowed_adaptive`` with ``--controller`` (the only method that reached the
 target on the 321-parameter residual law, and the most reliable one at 51 and 501)."""
 DT = 1e-3
-FULL_YAW_RATE_REF = mc.FULL_PLANT_YAW_RATE_REF  # rad/s, --plant full: yaw-rate references
 
 
 def parse(argv):
@@ -304,12 +303,9 @@ def main(argv=None):
     robot = load_robot(args.robot)
     quick = args.quick
     steps_sim = 1500 if quick else 6000  # compiled horizon, periods
-    dist = mc.Distributions()
     full_plant = args.plant == "full"
     fields = tu.FULL_FIELDS if full_plant else tu.PAPER_FIELDS
-    yaw_range = FULL_YAW_RATE_REF if full_plant else (0.0, 0.0)
-    if full_plant:
-        dist = dist._replace(one_wheel_prob=mc.FULL_PLANT_ONE_WHEEL_PROB)
+    dist, yaw_range = tu.training_distribution(args.plant)
     keep = 1.0 if args.estimator_gradients == "on" else 0.0
     base = f32(paper_controller("proposed", model=robot, estimator_gradients=keep))
     u0 = f32(tu.from_controller(paper_controller("proposed", model=robot)))
@@ -615,11 +611,8 @@ def tune_controller(args):
     law = f32(loaded)
     law_dt = float(law.dt)
     steps_law = int(round(duration / law_dt))  # the same horizon in the law's own periods
-    dist = mc.Distributions()
     full_plant = args.plant == "full"
-    yaw_range = FULL_YAW_RATE_REF if full_plant else (0.0, 0.0)
-    if full_plant:
-        dist = dist._replace(one_wheel_prob=mc.FULL_PLANT_ONE_WHEEL_PROB)
+    dist, yaw_range = tu.training_distribution(args.plant)
     try:
         u_tree = f32(law.unconstrain(law.params))
     except Exception as e:  # noqa: BLE001 - the user's function: one line, before any jit

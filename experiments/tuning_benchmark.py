@@ -124,7 +124,6 @@ SCHEDULE_SHAPES = {6: None, 51: (2, 5), 321: "residual", 501: (10, 10)}
 """n_params -> (speed knots, friction knots) of the gain schedule; 6: the constant law; 321: the
 learned residual law (``twipjax.control.residual.RESIDUAL``: the paper's law plus an MLP of 321
 weights, starting at exactly the paper's law)."""
-FULL_YAW_RATE_REF = mc.FULL_PLANT_YAW_RATE_REF  # rad/s, --plant full: yaw-rate references
 HELDOUT_SEED = 10_000
 NONFINITE_LOSS = 1e9
 """Recorded for a held-out loss that is not finite (a diverged rollout; JSON has no inf)."""
@@ -711,11 +710,7 @@ def main(argv=None):
             raise SystemExit(f"{why}; install the [bench] extra or leave out "
                              f"{sorted(evo.EVOSAX_METHODS)}")
     robot = paper_robot()
-    dist = mc.Distributions()
-    yaw = (0.0, 0.0)
-    if args.plant == "full":
-        dist = dist._replace(one_wheel_prob=mc.FULL_PLANT_ONE_WHEEL_PROB)
-        yaw = FULL_YAW_RATE_REF
+    dist, yaw = tu.training_distribution(args.plant)
     config = config_of(args)
     digest = hashlib.sha256(json.dumps(config, sort_keys=True).encode()).hexdigest()[:16]
     runs_dir = args.out / "runs"

@@ -72,3 +72,14 @@ def test_cma_method_resumes_by_replaying_its_generations(tmp_path):
     assert [h["popsize"] for h in full["history"]] == [9, 9, 9]  # 4 + ⌊3 ln 6⌋
     assert full["history"][0]["env_steps"] == 9 * 2 * 1500  # quick: batch 2, 1500 periods
     assert full["params"] != full["history"][0]["fitness"]
+
+
+def test_training_distribution_of_each_plant():
+    from twipjax.optimize import monte_carlo as mc
+    from twipjax.optimize import tuning as tu
+
+    dist, yaw = tu.training_distribution("longitudinal")
+    assert dist == mc.Distributions() and yaw == (0.0, 0.0)
+    dist, yaw = tu.training_distribution("full")
+    assert dist == mc.Distributions()._replace(one_wheel_prob=0.5) and yaw == (-1.0, 1.0)
+    assert mc.FULL_PLANT_ONE_WHEEL_PROB == 0.5 and mc.FULL_PLANT_YAW_RATE_REF == (-1.0, 1.0)

@@ -144,6 +144,19 @@ def value_matrix(nominal: RobotParams, weights: LossWeights = LossWeights(), dt:
     return np.asarray(design.cost_to_go, dtype=float) / dt
 
 
+def training_distribution(plant: str) -> tuple:
+    """``(Distributions, yaw_rate_ref)`` of the tuning runs on ``plant``: the Monte-Carlo
+    defaults and no yaw-rate reference on the longitudinal plant; on the full plant, the ice
+    under one wheel in :data:`~twipjax.optimize.monte_carlo.FULL_PLANT_ONE_WHEEL_PROB` of the
+    examples and a yaw-rate step uniform on
+    :data:`~twipjax.optimize.monte_carlo.FULL_PLANT_YAW_RATE_REF` (rad/s)."""
+    dist = mc.Distributions()
+    if plant == "full":
+        return dist._replace(one_wheel_prob=mc.FULL_PLANT_ONE_WHEEL_PROB), \
+            mc.FULL_PLANT_YAW_RATE_REF
+    return dist, (0.0, 0.0)
+
+
 def check_fields(fields) -> tuple:
     """``fields`` as a tuple, or ``ValueError`` for an unknown or repeated name."""
     fields = tuple(fields)
