@@ -11,6 +11,18 @@ from twipjax.dynamics.params import paper_robot, robot_from_dict
 from twipjax.jsonio import read_json
 
 
+def repo_relative(path) -> str | None:
+    """``path`` relative to the repository when it lies inside it, else as given (a result file
+    names no scratch folder of the machine that made it); ``None`` stays ``None``."""
+    if path is None:
+        return None
+    root = Path(__file__).resolve().parents[1]
+    try:
+        return str(Path(path).resolve().relative_to(root))
+    except ValueError:
+        return str(path)
+
+
 def git_commit() -> str | None:
     try:
         out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,

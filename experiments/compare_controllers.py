@@ -28,7 +28,7 @@ import jax
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import provenance  # noqa: E402
+from _common import provenance, repo_relative  # noqa: E402
 
 from twipjax.control.controller import MODES, paper_controller, paper_law  # noqa: E402
 from twipjax.control.interface import stack_params  # noqa: E402
@@ -100,15 +100,20 @@ def scenario_rows(controllers: dict, trials: int, quick: bool):
         if trials:
             summary = jax.jit(lambda d, c: reproduce.simulate_grid_trials(
                 robot, d, c, trials, realistic_sensors(), 0))(cells, ctrl)
-            survived = (~np.asarray(summary.fell) & ~np.asarray(summary.diverged)).sum(axis=1)
+            upright = ~np.asarray(summary.fell) & ~np.asarray(summary.diverged)
+            survived = upright.sum(axis=1)
+            done = (upright & np.asarray(summary.task_done)).sum(axis=1)
         for i, scenario in enumerate(SCENARIOS):
             row = {"scenario": scenario, "controller": name,
-                   "ideal": {k: float(np.asarray(v)[i]) if k != "fell" else bool(np.asarray(v)[i])
+                   "ideal": {k: (bool(np.asarray(v)[i]) if k in ("fell", "task_done")
+                                 else float(np.asarray(v)[i]))
                              for k, v in ideal._asdict().items()}}
             if trials:
-                k = int(survived[i])
+                k, j = int(survived[i]), int(done[i])
                 row["realistic"] = {"trials": trials, "survived": k, "survival": k / trials,
-                                    "survival_ci95": list(wilson_interval(k, trials))}
+                                    "survival_ci95": list(wilson_interval(k, trials)),
+                                    "task_done": j, "task_rate": j / trials,
+                                    "task_ci95": list(wilson_interval(j, trials))}
             rows.append(row)
     return rows
 
@@ -126,16 +131,21 @@ def collect(results: Path) -> dict:
     def mc_pick(doc):
         return {"survival": {n: s["survival_rate"] for n, s in doc["controllers"].items()},
                 "survival_ci95": {n: s["survival_wilson95"] for n, s in doc["controllers"].items()},
+                "task_rate": {n: s.get("task_rate") for n, s in doc["controllers"].items()},
+                "task_ci95": {n: s.get("task_wilson95") for n, s in doc["controllers"].items()},
                 "samples": doc.get("samples"),
                 "provenance": doc.get("provenance")}
 
     def tol_pick(doc):
-        return {"cliffs": doc.get("cliffs"), "provenance": doc.get("provenance")}
+        return {"cliffs": doc.get("cliffs"), "task_cliffs": doc.get("task_cliffs"),
+                "provenance": doc.get("provenance")}
 
     def tune_pick(doc):
         held, loss = doc["held_out"], doc["held_out_exact_loss"]
         return {"held_out": {k: {"loss": loss[k], "survival": held[k]["survival_rate"],
-                                 "survival_ci95": held[k]["survival_wilson95"]} for k in loss},
+                                 "survival_ci95": held[k]["survival_wilson95"],
+                                 "task_rate": held[k].get("task_rate"),
+                                 "task_ci95": held[k].get("task_wilson95")} for k in loss},
                 "held_out_samples": doc["held_out_distribution"]["samples"],
                 "steps": doc["config"].get("steps"), "batch": doc["config"].get("batch"),
                 "training_wall_time_s": doc.get("training_wall_time_s"),
@@ -149,29 +159,33 @@ def collect(results: Path) -> dict:
 
 
 def plot(rows, path: Path):
-    """Realistic-sensor survival per scenario and controller (ideal-sensor falls hatched)."""
+    """Realistic-sensor survival and task done per scenario and controller (hatched: the
+    ideal-sensor run fell, or did not do the task)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     names = list(dict.fromkeys(r["controller"] for r in rows))
-    fig, ax = plt.subplots(figsize=(8, 3.4))
+    fig, axes = plt.subplots(2, 1, figsize=(8, 6.4), sharex=True)
     width = 0.8 / len(names)
-    for j, n in enumerate(names):
-        mine = [r for r in rows if r["controller"] == n]
-        x = np.arange(len(mine)) + (j - (len(names) - 1) / 2) * width
-        surv = [r.get("realistic", {}).get("survival", np.nan) for r in mine]
-        bars = ax.bar(x, surv, width, label=n)
-        for b, r in zip(bars, mine):
-            if r["ideal"]["fell"]:
-                b.set_hatch("//")
-    ax.set_xticks(np.arange(len(SCENARIOS)), SCENARIOS)
-    ax.set_ylim(0, 1.05)
-    ax.set_ylabel("survival, realistic sensors")
-    ax.set_title("Paper scenarios: the paper's three controllers and two user laws "
-                 "(hatched: falls with ideal sensors)", fontsize=9)
-    ax.legend(fontsize=7, ncol=len(names), loc="lower center")
+    for ax, key, ideal_fail, label in (
+            (axes[0], "survival", lambda r: r["ideal"]["fell"], "survival"),
+            (axes[1], "task_rate", lambda r: not r["ideal"]["task_done"], "task done")):
+        for j, n in enumerate(names):
+            mine = [r for r in rows if r["controller"] == n]
+            x = np.arange(len(mine)) + (j - (len(names) - 1) / 2) * width
+            rate = [r.get("realistic", {}).get(key, np.nan) for r in mine]
+            bars = ax.bar(x, rate, width, label=n)
+            for b, r in zip(bars, mine):
+                if ideal_fail(r):
+                    b.set_hatch("//")
+        ax.set_ylim(0, 1.05)
+        ax.set_ylabel(f"{label}, realistic sensors")
+    axes[1].set_xticks(np.arange(len(SCENARIOS)), SCENARIOS)
+    axes[0].set_title("Paper scenarios: the paper's three controllers and two user laws "
+                      "(hatched: fails with ideal sensors)", fontsize=9)
+    axes[1].legend(fontsize=7, ncol=len(names), loc="lower center")
     fig.tight_layout()
     tmp = path.with_suffix(".tmp.png")
     fig.savefig(tmp, dpi=120)
@@ -209,7 +223,7 @@ def main(argv=None):
     rows = scenario_rows(controllers, args.trials, args.quick)
     doc = {"schema": SCHEMA, "version": 1, "quick": args.quick,
            "controllers": list(controllers), "paper_controllers": list(PAPER),
-           "user_controllers": list(USER), "residual_file": residual,
+           "user_controllers": list(USER), "residual_file": repo_relative(residual),
            "scenarios": rows, "studies": collect(args.results),
            "wall_time_s": time.time() - started, "provenance": provenance()}
     args.out.mkdir(parents=True, exist_ok=True)
@@ -217,8 +231,10 @@ def main(argv=None):
     plot(rows, args.out / "comparison.png")
     for r in rows:
         real = r.get("realistic")
-        tail = f"  realistic {real['survived']}/{real['trials']}" if real else ""
+        tail = (f"  realistic survived {real['survived']}/{real['trials']}, task done "
+                f"{real['task_done']}/{real['trials']}" if real else "")
         print(f"{r['scenario']:>13} {r['controller']:>13}: fell={r['ideal']['fell']!s:5} "
+              f"task={r['ideal']['task_done']!s:5} "
               f"max|θ|={r['ideal']['max_abs_pitch_deg']:5.1f}° "
               f"slip={r['ideal']['max_wheel_slip_mps']:.3f} m/s{tail}")
     return doc

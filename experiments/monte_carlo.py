@@ -13,7 +13,8 @@ rename) to ``DIR/chunks/`` with a SHA-256 of its arrays; running the same comman
 after the last finished chunk, bit-identically however often the run was killed (a test SIGKILLs
 it at random moments). A chunk that is truncated, damaged or of the wrong length is reported and
 recomputed, never used; a damaged ``run.json`` is refused with a message. At the end: ``DIR/summary.json``
-(survival with Wilson 95 % intervals, quantiles, env-steps/s, the resolved configuration),
+(survival and the task outcome, each with Wilson 95 % intervals, quantiles, env-steps/s, the
+resolved configuration; the task is defined in :mod:`twipjax.optimize.outcomes`),
 ``DIR/samples.npz`` (sampled parameters and per-sample outcomes) and two figures.
 
 ``--controller module:object`` (repeatable; ``experiments/_controllers.py``) adds a user law (a
@@ -102,6 +103,7 @@ from twipjax.jsonio import (  # noqa: E402
 from twipjax.optimize import monte_carlo as mc  # noqa: E402
 from twipjax.optimize.multiprocess import process_chunks  # noqa: E402
 from twipjax.scenarios import stack  # noqa: E402
+from twipjax.sim import Summary, task_definition  # noqa: E402
 
 SCHEMA = "twipjax.monte_carlo"
 LANES = 32
@@ -195,6 +197,7 @@ def resolve(args, users=()):
         "samples": args.samples, "scenario": args.scenario, "controllers": names,
         "backend": args.backend, "plant": plant, "seed": args.seed, "duration_s": args.duration,
         "dtype": "float64" if args.x64 else "float32",
+        "task": task_definition(),
         "distributions": dist._asdict(), "robot": robot._asdict(),
         "controller_params": [{k: (np.asarray(v).tolist() if k != "model" else None)
                                for k, v in c._asdict().items()} for c in ctrls],
@@ -224,9 +227,19 @@ def survivors(outcomes: dict, names: list[str], valid: int) -> np.ndarray:
     return np.array([stats[n]["survived"] for n in names], dtype=np.int64)
 
 
-def live_postfix(names, survived, seen):
-    """The progress bar's live figures: survival over the ``seen`` requested samples so far."""
-    return {"n": seen, **{n: f"{s / seen:.3f}" for n, s in zip(names, survived)}}
+def live_postfix(names, survived, seen, tasks=None):
+    """The progress bar's live figures: survival (and, given ``tasks``, the task done, as
+    ``survival/task``) over the ``seen`` requested samples so far."""
+    if tasks is None:
+        return {"n": seen, **{n: f"{s / seen:.3f}" for n, s in zip(names, survived)}}
+    return {"n": seen, **{n: f"{s / seen:.3f}/{t / seen:.3f}"
+                          for n, s, t in zip(names, survived, tasks)}}
+
+
+def task_counts(outcomes: dict, names: list[str], valid: int) -> np.ndarray:
+    """Task outcomes per controller among the first ``valid`` samples (as :func:`mc.summarize`)."""
+    stats = mc.summarize({k: np.asarray(v)[:valid] for k, v in outcomes.items()}, names)
+    return np.array([stats[n]["task_done"] for n in names], dtype=np.int64)
 
 
 def config_hash(config):
@@ -244,6 +257,9 @@ def load_chunk(path: Path, rows: int) -> dict:
     arrays = read_npz_with_digest(path)
     if "out_fell" not in arrays:
         raise ValueError(f"{path}: not a Monte-Carlo chunk (no outcomes)")
+    missing = [f for f in Summary._fields if f"out_{f}" not in arrays]
+    if missing:
+        raise ValueError(f"{path}: lacks the outcome {missing[0]!r} (an older chunk layout)")
     if arrays["out_fell"].shape[0] != rows:
         raise ValueError(f"{path}: holds {arrays['out_fell'].shape[0]} samples, expected {rows}")
     return arrays
@@ -256,23 +272,26 @@ def plot(dir_: Path, params, outcomes, names):
     import matplotlib.pyplot as plt
 
     survived = ~(outcomes["out_fell"] | outcomes["out_diverged"])
+    task = survived & outcomes["out_task_done"]
     mu_k = params["param_ice_mu_k"]
     edges = np.linspace(mu_k.min(), mu_k.max() + 1e-9, 11)
     centres = 0.5 * (edges[1:] + edges[:-1])
     fig, ax = plt.subplots(figsize=(6, 4))
     for c, name in enumerate(names):
-        rates, lo, hi = [], [], []
+        rates, lo, hi, task_rates = [], [], [], []
         for a, b in zip(edges[:-1], edges[1:]):
             m = (mu_k >= a) & (mu_k < b)
             k, n = int(survived[m, c].sum()), int(m.sum())
             rates.append(k / n if n else np.nan)
+            task_rates.append(task[m, c].mean() if n else np.nan)
             w = mc.wilson_interval(k, n)
             lo.append(w[0])
             hi.append(w[1])
-        ax.plot(centres, rates, "o-", label=name)
-        ax.fill_between(centres, lo, hi, alpha=0.15)
-    ax.set(xlabel="ice kinetic friction μ_k", ylabel="survival rate", ylim=(0, 1.02),
-           title="Survival vs ice friction (Wilson 95 % bands)")
+        line, = ax.plot(centres, rates, "o-", label=f"{name} survival")
+        ax.plot(centres, task_rates, "x:", color=line.get_color(), label=f"{name} task done")
+        ax.fill_between(centres, lo, hi, alpha=0.15, color=line.get_color())
+    ax.set(xlabel="ice kinetic friction μ_k", ylabel="rate", ylim=(0, 1.02),
+           title="Survival (solid, Wilson 95 % bands) and task done (dotted) vs ice friction")
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
@@ -434,6 +453,7 @@ def main(argv=None):
     # it is counted: a damaged one is reported and computed again, never used.
     done = []
     survived = np.zeros(len(names), dtype=np.int64)
+    tasks = np.zeros(len(names), dtype=np.int64)
     seen = 0
     for path in sorted(chunks_dir.glob("chunk_*.npz")):
         i = int(path.stem.split("_")[1])
@@ -447,11 +467,12 @@ def main(argv=None):
             continue
         done.append(i)
         survived += survivors({k[4:]: z[k] for k in z if k.startswith("out_")}, names, valid(i))
+        tasks += task_counts({k[4:]: z[k] for k in z if k.startswith("out_")}, names, valid(i))
         seen += valid(i)
     bar = tqdm(total=len(mine), initial=len(done), unit="chunk",
                desc=f"monte_carlo[{cluster.process_id}]" if multi else "monte_carlo")
     if seen:
-        bar.set_postfix(live_postfix(names, survived, seen))
+        bar.set_postfix(live_postfix(names, survived, seen, tasks))
     run_time = 0.0
     new_samples = 0
     for ci in sorted(mine):
@@ -466,9 +487,10 @@ def main(argv=None):
         run_time += time.time() - t0
         save_chunk(chunks_dir / f"chunk_{ci:06d}.npz", params, outcomes)
         survived += survivors(outcomes._asdict(), names, valid(ci))
+        tasks += task_counts(outcomes._asdict(), names, valid(ci))
         seen += valid(ci)
         new_samples += chunk
-        bar.set_postfix(live_postfix(names, survived, seen))
+        bar.set_postfix(live_postfix(names, survived, seen, tasks))
         bar.update()
     bar.close()
     if not multi:
@@ -550,7 +572,9 @@ def finish(args, out, names, config, digest, devices, chunk, n_chunks, steps, ne
     for n in names:
         s = stats[n]
         lo, hi = s["survival_wilson95"]
-        print(f"{n:9s} survival {s['survival_rate']:.4f} [{lo:.4f}, {hi:.4f}]  diverged {s['diverged']}")
+        tlo, thi = s["task_wilson95"]
+        print(f"{n:9s} survival {s['survival_rate']:.4f} [{lo:.4f}, {hi:.4f}]  task done "
+              f"{s['task_rate']:.4f} [{tlo:.4f}, {thi:.4f}]  diverged {s['diverged']}")
     atomic_write_text(out / "DONE", "ok\n")
     print(f"wrote {out}/summary.json, samples.npz and figures")
     if args.check is not None:

@@ -11,7 +11,9 @@ pitch gated on |f| ≈ g, 4096-count wrapping encoders, current-measured torque,
 delays), ``--trials`` seeded noise realisations per cell (trial j uses
 ``fold_in(PRNGKey(--seed), j)`` in every cell):
 ``outcomes.json["realistic"]`` is a list of ``{scenario, controller, trials, survived, survival,
-survival_ci95: [lo, hi]}`` (Wilson 95 %), printed beside the deterministic table and drawn in
+survival_ci95: [lo, hi], task_done, task_rate, task_ci95}`` (Wilson 95 %; the task outcome of
+:mod:`twipjax.optimize.outcomes`: upright, driven and tracked), printed beside the deterministic
+table and drawn in
 ``DIR/realistic_matrix.png``. ``outcomes.json["realistic_ungated_attitude"]`` holds the step_down
 row again with the simple complementary filter (``attitude_accel_gate = 0``, the accelerometer
 trusted in flight and at the landing): what the gate of ``realistic_sensors()`` buys.
@@ -44,7 +46,7 @@ from twipjax.optimize.monte_carlo import wilson_interval  # noqa: E402
 from twipjax.optimize.outcomes import outcome  # noqa: E402
 from twipjax.optimize.paper_outcomes import PAPER_REPORTED  # noqa: E402
 from twipjax.scenarios import DURATION, SCENARIOS, paper_scenario  # noqa: E402
-from twipjax.sim import FALL_ANGLE  # noqa: E402
+from twipjax.sim import FALL_ANGLE, task_definition  # noqa: E402
 
 BACKENDS = {"analytic": "full", "mjx": "mjx", "mjx_static": "mjx_static"}
 DEFAULT_TRIALS = 32
@@ -60,11 +62,14 @@ def realistic_matrix(robot, cases, data, ctrl, plant, trials, seed, sensors=None
                                                               plant))
     summary = jax.block_until_ready(run(data, ctrl))
     survived = ~(np.asarray(summary.fell) | np.asarray(summary.diverged))
+    done = survived & np.asarray(summary.task_done)
     out = []
-    for (name, mode), row in zip(cases, survived):
-        k = int(row.sum())
+    for (name, mode), row, task in zip(cases, survived, done):
+        k, j = int(row.sum()), int(task.sum())
         out.append({"scenario": name, "controller": mode, "trials": trials, "survived": k,
-                    "survival": k / trials, "survival_ci95": list(wilson_interval(k, trials))})
+                    "survival": k / trials, "survival_ci95": list(wilson_interval(k, trials)),
+                    "task_done": j, "task_rate": j / trials,
+                    "task_ci95": list(wilson_interval(j, trials))})
     return out
 
 
@@ -74,21 +79,24 @@ def plot_realistic(realistic, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7.5, 3.8))
+    fig, axes = plt.subplots(1, 2, figsize=(12, 3.8), sharey=True)
     width = 0.26
-    for j, mode in enumerate(reproduce.CONTROLLERS):
-        rows = [r for r in realistic if r["controller"] == mode]
-        x = np.arange(len(rows)) + (j - 1) * width
-        s = np.array([r["survival"] for r in rows])
-        lo, hi = np.array([r["survival_ci95"] for r in rows]).T
-        ax.bar(x, s, width, label=mode, yerr=[s - lo, hi - s], capsize=3)
-    ax.set_xticks(np.arange(len(SCENARIOS)))
-    ax.set_xticklabels(SCENARIOS)
-    ax.set(ylabel="survival", ylim=(0, 1.05),
-           title=f"Paper matrix under realistic sensors ({realistic[0]['trials']} trials a cell, "
-                 "Wilson 95 %)")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3, axis="y")
+    for ax, (key, ci, label) in zip(axes, (("survival", "survival_ci95", "survival"),
+                                           ("task_rate", "task_ci95", "task done (upright, "
+                                                                      "drove, tracked)"))):
+        for j, mode in enumerate(reproduce.CONTROLLERS):
+            rows = [r for r in realistic if r["controller"] == mode]
+            x = np.arange(len(rows)) + (j - 1) * width
+            s = np.array([r[key] for r in rows])
+            lo, hi = np.array([r[ci] for r in rows]).T
+            ax.bar(x, s, width, label=mode, yerr=[s - lo, hi - s], capsize=3)
+        ax.set_xticks(np.arange(len(SCENARIOS)))
+        ax.set_xticklabels(SCENARIOS)
+        ax.set(ylabel=label, ylim=(0, 1.05), title=label)
+        ax.grid(alpha=0.3, axis="y")
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"Paper matrix under realistic sensors ({realistic[0]['trials']} trials a cell, "
+                 "Wilson 95 %)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -234,6 +242,10 @@ def main(argv=None):
             "max_abs_pitch_deg": float(outs.max_abs_pitch_deg[i]),
             "max_wheel_slip_mps": float(outs.max_wheel_slip_mps[i]),
             "final_position_m": float(outs.final_position_m[i]),
+            "task_done": bool(outs.task_done[i]),
+            "distance_m": float(outs.distance_m[i]),
+            "ref_distance_m": float(outs.ref_distance_m[i]),
+            "final_speed_error_mps": float(outs.final_speed_error_mps[i]),
             "max_abs_pitch_after_event_deg": pitch_after,
             "left_icy_section": (None if ice_end is None else bool(x[-1] >= ice_end and not fell)),
             "paper_fell": paper_fell,
@@ -246,6 +258,7 @@ def main(argv=None):
         "duration_s": DURATION,
         "control_period_s": float(paper_controller("proposed", model=robot).dt),
         "fall_angle_deg": math.degrees(FALL_ANGLE),
+        "task": task_definition(),
         "sensors": "ideal",
         "realistic_sensors": {k: float(v) for k, v in realistic_sensors()._asdict().items()},
         "realistic_trials": args.trials, "realistic_seed": args.seed,
@@ -277,21 +290,23 @@ def main(argv=None):
     bar.close()
 
     print(f"\n{'scenario':13s} {'controller':10s} {'fell':>6s} {'t_fall':>7s} {'max|θ|':>7s} "
-          f"{'slip':>7s} {'x_end':>7s}  paper")
+          f"{'slip':>7s} {'x_end':>7s} {'task':>5s}  paper")
     for r in results:
         tf = f"{r['fall_time_s']:.2f}" if r["fell"] else "-"
         paper = {True: "falls", False: "upright", None: "-"}[r["paper_fell"]]
         print(f"{r['scenario']:13s} {r['controller']:10s} {str(r['fell']):>6s} {tf:>7s} "
               f"{r['max_abs_pitch_deg']:7.1f} {r['max_wheel_slip_mps']:7.3f} "
-              f"{r['final_position_m']:7.2f}  {paper}")
+              f"{r['final_position_m']:7.2f} {'done' if r['task_done'] else 'no':>5s}  {paper}")
     if realistic:
-        print(f"\nrealistic sensors ({args.trials} seeded trials per cell): survival [Wilson 95 %]")
-        print(f"{'scenario':13s} " + " ".join(f"{m:>22s}" for m in reproduce.CONTROLLERS))
+        print(f"\nrealistic sensors ({args.trials} seeded trials per cell): survival / task done "
+              "[Wilson 95 %]")
+        print(f"{'scenario':13s} " + " ".join(f"{m:>27s}" for m in reproduce.CONTROLLERS))
         for name in SCENARIOS:
             cells = {r["controller"]: r for r in realistic if r["scenario"] == name}
             print(f"{name:13s} " + " ".join(
-                f"{cells[m]['survival']:6.3f} [{cells[m]['survival_ci95'][0]:.2f}, "
-                f"{cells[m]['survival_ci95'][1]:.2f}]" for m in reproduce.CONTROLLERS))
+                f"{cells[m]['survival']:5.3f} / {cells[m]['task_rate']:5.3f} "
+                f"[{cells[m]['task_ci95'][0]:.2f}, {cells[m]['task_ci95'][1]:.2f}]"
+                for m in reproduce.CONTROLLERS))
         cells = {r["controller"]: r for r in ungated}
         print(f"{'(ungated)':13s} " + " ".join(
             f"{cells[m]['survival']:6.3f} [{cells[m]['survival_ci95'][0]:.2f}, "

@@ -8,8 +8,9 @@ For pid, mtte, proposed and the tuned controller (``--tuned``, default
 ``experiments/frozen_tuned/default.json`` when it exists), each with the wheel rate from the gyro
 (the default law) and from the differentiated pitch (the earlier law), on the paper's ice
 profiles (acceleration and deceleration; ice μ_s 0.2 / μ_k 0.1 at a random position, ±10 %
-robot: :func:`twipjax.optimize.sensor_tolerance.paper_ice`), it measures survival with Wilson 95 %
-intervals over ``--trials`` seeded examples per level of each channel of
+robot: :func:`twipjax.optimize.sensor_tolerance.paper_ice`), it measures survival and the task
+outcome (upright, driven and tracked: :mod:`twipjax.optimize.outcomes`), each with Wilson 95 %
+intervals, over ``--trials`` seeded examples per level of each channel of
 :data:`twipjax.optimize.sensor_tolerance.CHANNELS`, all other sensors perfect; plus the combined
 robot-ready target (pitch noise 5 mrad, gyro noise 0.02 rad/s, 1024-count encoders).
 
@@ -28,7 +29,9 @@ configuration (seed, trials, duration, levels, robot and every controller's para
 SHA-256): a ``partial.json`` of another configuration, e.g. left by a run before a change of the
 robot defaults, is refused with a message instead of being mixed in; it is deleted once the
 outputs are written. Outputs: ``DIR/tolerance.json``
-(survival, intervals and cliffs), ``DIR/tolerance_curves.png`` and ``DIR/cliffs.md``.
+(survival and task, intervals, and the cliffs of each: ``cliffs`` where survival and
+``task_cliffs`` where the task outcome drops below 0.5), ``DIR/tolerance_curves.png`` and
+``DIR/cliffs.md`` (both tables).
 For both cores of a CPU, run with ``XLA_FLAGS=--xla_force_host_platform_device_count=2``.
 """
 
@@ -46,7 +49,7 @@ from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).parent))
 import _controllers as user_laws  # noqa: E402
-from _common import f32, load_robot, provenance  # noqa: E402
+from _common import f32, load_robot, provenance, repo_relative  # noqa: E402
 
 from twipjax.control.controller import (  # noqa: E402
     MODES,
@@ -66,6 +69,7 @@ from twipjax.jsonio import (  # noqa: E402
 from twipjax.optimize import monte_carlo as mc  # noqa: E402
 from twipjax.optimize import sensor_tolerance as st  # noqa: E402
 from twipjax.scenarios import stack  # noqa: E402
+from twipjax.sim import task_definition  # noqa: E402
 
 SCHEMA = "twipjax.sensor_tolerance"
 PROFILES = ("acceleration", "deceleration")
@@ -121,7 +125,7 @@ def configuration_digest(args, ctrls, robot, chans, users=()) -> str:
               for n, c in ctrls.items()}
     doc = {"seed": args.seed, "trials": args.trials, "duration": args.duration,
            "levels": {n: [float(v) for v in lv] for n, lv in chans.items()},
-           "robot": robot_to_dict(robot), "controllers": leaves}
+           "robot": robot_to_dict(robot), "controllers": leaves, "task": task_definition()}
     if users:  # only then: a run without --controller keeps its resume key
         doc["user_controllers"] = user_laws.describe(users)
     return checksum(doc)
@@ -173,13 +177,16 @@ def run_all(args, ctrls, robot, out, users=()):
                 for g in range(len(groups))]
         ok = np.concatenate([~(np.asarray(o.fell) | np.asarray(o.diverged))[: args.trials]
                              for o in outs], axis=1)
+        task = ok & np.concatenate([np.asarray(o.task_done)[: args.trials] for o in outs], axis=1)
         done[key] = {"profile": profile, "channel": channel, "level": level,
-                     "survived": ok.sum(axis=0).astype(int).tolist(), "trials": args.trials}
-        atomic_write_json(partial_path, {"schema": SCHEMA + ".partial", "version": 2,
+                     "survived": ok.sum(axis=0).astype(int).tolist(),
+                     "task_done": task.sum(axis=0).astype(int).tolist(), "trials": args.trials}
+        atomic_write_json(partial_path, {"schema": SCHEMA + ".partial", "version": 3,
                                          "configuration_sha256": digest, "controllers": names,
                                          "cells": done})
         bar.set_postfix({"cell": f"{profile[:5]}/{channel}={level:g}",
-                         "proposed": f"{ok[:, names.index('proposed')].mean():.2f}"})
+                         "proposed": f"{ok[:, names.index('proposed')].mean():.2f}/"
+                                     f"{task[:, names.index('proposed')].mean():.2f}"})
         bar.update()
     bar.close()
     return names, done, chans
@@ -190,33 +197,47 @@ def _key(profile, channel, level):
 
 
 def summarize(names, cells, chans, trials):
-    """Pooled (both profiles) and per-profile survival, Wilson intervals and cliffs."""
-    curves, cliffs = {}, {}
+    """Pooled (both profiles) and per-profile survival and task done, Wilson intervals and the
+    cliffs of each: ``(curves, cliffs, task_cliffs, target)``."""
+    curves, cliffs, task_cliffs = {}, {}, {}
+    n = trials * len(PROFILES)
     for channel, lvs in chans.items():
         curves[channel] = {}
         cliffs[channel] = {}
+        task_cliffs[channel] = {}
         worse = st.CHANNELS[channel].worse_when
         for c, name in enumerate(names):
             pooled = [sum(cells[_key(p, channel, lv)]["survived"][c] for p in PROFILES)
                       for lv in lvs]
-            n = trials * len(PROFILES)
+            pooled_task = [sum(cells[_key(p, channel, lv)]["task_done"][c] for p in PROFILES)
+                           for lv in lvs]
             rate = [k / n for k in pooled]
+            task_rate = [k / n for k in pooled_task]
             curves[channel][name] = {
                 "levels": list(lvs), "survival": rate,
                 "wilson95": [list(mc.wilson_interval(k, n)) for k in pooled],
+                "task": task_rate,
+                "task_wilson95": [list(mc.wilson_interval(k, n)) for k in pooled_task],
                 "per_profile": {p: [cells[_key(p, channel, lv)]["survived"][c] / trials
                                     for lv in lvs] for p in PROFILES},
+                "task_per_profile": {p: [cells[_key(p, channel, lv)]["task_done"][c] / trials
+                                         for lv in lvs] for p in PROFILES},
             }
             first, interp = st.cliff(lvs, rate, worse)
             cliffs[channel][name] = {"first_failing_level": first, "interpolated": interp}
+            first, interp = st.cliff(lvs, task_rate, worse)
+            task_cliffs[channel][name] = {"first_failing_level": first, "interpolated": interp}
     target = {}
     for c, name in enumerate(names):
         target[name] = {}
         for p in PROFILES:
-            k = cells[_key(p, "target", 0.0)]["survived"][c]
+            cell = cells[_key(p, "target", 0.0)]
+            k, j = cell["survived"][c], cell["task_done"][c]
             target[name][p] = {"survival": k / trials, "survived": k, "trials": trials,
-                               "wilson95": list(mc.wilson_interval(k, trials))}
-    return curves, cliffs, target
+                               "wilson95": list(mc.wilson_interval(k, trials)),
+                               "task": j / trials, "task_done": j,
+                               "task_wilson95": list(mc.wilson_interval(j, trials))}
+    return curves, cliffs, task_cliffs, target
 
 
 def cliff_table(names, cliffs):
@@ -265,17 +286,20 @@ def plot(path, names, curves):
                     label=name if "/" not in name else f"{base} (pitch diff.)")
             if "/" not in name:
                 ax.fill_between(x, lo, hi, color=colors[base], alpha=0.12)
+                ax.plot(x, c["task"], ":", marker="x", ms=3, color=colors[base],
+                        label=f"{base} task done")
         ax.set_xticks(np.arange(len(c["levels"])))
         ax.set_xticklabels([f"{v:g}" for v in c["levels"]], rotation=45, fontsize=7)
         ax.axhline(0.5, color="grey", lw=0.6, ls=":")
         ax.set(title=f"{channel} ({st.CHANNELS[channel].unit})", ylim=(-0.02, 1.02),
-               ylabel="survival")
+               ylabel="survival / task done")
         ax.grid(alpha=0.3)
     for ax in axes.flat[len(chans):]:
         ax.axis("off")
     axes.flat[0].legend(fontsize=7)
     fig.suptitle("Survival on the paper's ice vs one sensor imperfection (solid: gyro ω, "
-                 "dashed: pitch-differenced ω; Wilson 95 % bands)", fontsize=10)
+                 "dashed: pitch-differenced ω; Wilson 95 % bands); dotted: task done (gyro ω)",
+                 fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -291,26 +315,32 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     names, cells, chans = run_all(args, ctrls, robot, out, users)
-    curves, cliffs, target = summarize(names, cells, chans, args.trials)
+    curves, cliffs, task_cliffs, target = summarize(names, cells, chans, args.trials)
     table = cliff_table(names, cliffs)
+    task_table = cliff_table(names, task_cliffs)
     doc = {"schema": SCHEMA, "version": 1, "controllers": names, "trials_per_profile": args.trials,
            "profiles": list(PROFILES), "duration_s": args.duration, "seed": args.seed,
-           "quick": args.quick, "tuned_file": tuned_path, "curves": curves, "cliffs": cliffs,
+           "quick": args.quick, "tuned_file": repo_relative(tuned_path), "curves": curves,
+           "cliffs": cliffs, "task_cliffs": task_cliffs, "task": task_definition(),
            "target": {"sensors": st.TARGET, "survival": target}, "wall_time_s": time.time() - t0,
            "modes": {n: int(ctrls[n].mode) for n in names if n in ctrls}, "mode_names": MODES,
            **({"user_controllers": user_laws.describe(users)} if users else {}),
            "provenance": provenance()}
     atomic_write_json(out / "tolerance.json", doc)
-    atomic_write_text(out / "cliffs.md", table)
+    atomic_write_text(out / "cliffs.md", "Survival below 0.5:\n\n" + table
+                      + "\nTask done below 0.5:\n\n" + task_table)
     if not args.no_figures:
         plot(out / "tolerance_curves.png", names, curves)
     print("cliff (survival < 0.5, pooled over both profiles; gyro / pitch-differenced ω):")
     print(table)
+    print("task cliff (task done < 0.5, pooled over both profiles):")
+    print(task_table)
     for name in names:
         t = target[name]
         print(f"target sensors  {name:22s} " + "  ".join(
-            f"{p} {t[p]['survival']:.3f} [{t[p]['wilson95'][0]:.3f}, {t[p]['wilson95'][1]:.3f}]"
-            for p in PROFILES))
+            f"{p} survival {t[p]['survival']:.3f} [{t[p]['wilson95'][0]:.3f}, "
+            f"{t[p]['wilson95'][1]:.3f}] task {t[p]['task']:.3f} [{t[p]['task_wilson95'][0]:.3f}, "
+            f"{t[p]['task_wilson95'][1]:.3f}]" for p in PROFILES))
     print(f"wrote {out}/tolerance.json, cliffs.md and figures ({time.time() - t0:.0f} s)")
 
 

@@ -525,6 +525,8 @@ def main(argv=None):
     hp, ht = held_out["paper"], held_out["tuned"]
     print(f"held-out survival: paper {hp['survival_rate']:.3f} {hp['survival_wilson95']}, "
           f"tuned {ht['survival_rate']:.3f} {ht['survival_wilson95']}")
+    print(f"held-out task done: paper {hp['task_rate']:.3f} {hp['task_wilson95']}, "
+          f"tuned {ht['task_rate']:.3f} {ht['task_wilson95']}")
     if full_plant:
         hy = held_out["tuned_paper_yaw_gains"]
         print(f"  tuned yaw gains {summary['tuned']['yaw_gains']} vs the paper's "
@@ -619,7 +621,10 @@ def tune_controller(args):
         raise SystemExit(f"--controller {spec}: unconstrain(params) failed ({type(e).__name__}: "
                          f"{e})") from None
     leaves = jax.tree.leaves(u_tree)
-    if not leaves or any(np.asarray(x).dtype.kind != "f" for x in leaves):
+    if not leaves:
+        raise SystemExit(f"--controller {spec}: the law has no parameters to tune (params is "
+                         "empty: a fixed law runs in monte_carlo.py and sensor_tolerance.py)")
+    if any(np.asarray(x).dtype.kind != "f" for x in leaves):
         raise SystemExit(f"--controller {spec}: unconstrain(params) must give floating-point "
                          "arrays to tune (at least one)")
     u0, unravel = ravel_pytree(u_tree)
@@ -769,6 +774,7 @@ def tune_controller(args):
     for name in HELD_OUT_NAMES:
         h = held_out[name]
         print(f"held-out {name:15s} survival {h['survival_rate']:.3f} {h['survival_wilson95']}  "
+              f"task done {h['task_rate']:.3f} {h['task_wilson95']}  "
               f"exact loss {held_out_loss[name]:.5g}")
     print(f"exact loss on the first training batch: {first_batch_losses}")
     print("frozen: " + (frozen_path or f"none ({frozen_reason})"))

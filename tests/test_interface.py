@@ -396,7 +396,7 @@ def test_lqr_params_design_at_the_given_robot_and_defaults():
         validate_lqr(paper_controller())
     with pytest.raises(ValueError, match=r"expected shape \(4,\), got \(3,\)"):
         validate_lqr(q._replace(gains=np.zeros(3)))
-    with pytest.raises(ValueError, match=r"'encoder_period': must be >= 0, got -1.0"):
+    with pytest.raises(ValueError, match=r"'encoder_period': must be a scalar >= 0, got -1.0"):
         validate_lqr(q._replace(encoder_period=-1.0))
     with pytest.raises(ValueError, match=r"'dt': must be a scalar > 0"):
         validate_lqr(q._replace(dt=np.array([1e-3, 1e-3])))

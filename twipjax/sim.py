@@ -110,8 +110,33 @@ def wheel_slip(kin, robot: RobotParams):
     return centre - robot.r * kin.wheel_rate
 
 
+TASK_WINDOW_S = 1.0
+"""s: the task's settling window, the last second of a run (the paper's scenarios step their
+reference at 3 s of 8, the Monte-Carlo's by 4 s: at least 3 s before it opens)."""
+TASK_DISTANCE_FRACTION = 0.5
+"""The task's progress bound: the distance travelled (∫V dt, along the heading) must reach this
+fraction of the reference's (∫V_ref dt). A law that stands still scores 0 against any reference
+that moves; the laws that track reach 0.82–1.4 of it in the paper's scenarios (the lag of a
+start from rest on the low side, a stop on ice on the high side), so half is far from both."""
+TASK_SPEED_TOLERANCE = 0.25
+"""m/s: the task's tracking bound: |mean of V − V_ref over the last :data:`TASK_WINDOW_S`| must
+be at most this, a quarter of the paper's 1 m/s reference steps (the laws that track settle to
+within 0.15 m/s there). It is what fails a robot that never stops on a stop, or that crawls."""
+
+
+def task_definition() -> dict:
+    """The task outcome's constants, for a result file's configuration (JSON)."""
+    return {"window_s": TASK_WINDOW_S, "distance_fraction": TASK_DISTANCE_FRACTION,
+            "speed_tolerance_mps": TASK_SPEED_TOLERANCE}
+
+
 class Summary(NamedTuple):
-    """Per-run outcome: :func:`summary_update` over the periods of a run (bounded memory)."""
+    """Per-run outcome: :func:`summary_update` over the periods of a run (bounded memory).
+
+    The *task outcome* ``task_done`` is the run done upright: it did not fall or diverge, it
+    travelled at least :data:`TASK_DISTANCE_FRACTION` of the reference's distance (signed, along
+    the heading), and its mean speed error over the last :data:`TASK_WINDOW_S` is within
+    :data:`TASK_SPEED_TOLERANCE` (:func:`task_done`)."""
 
     fell: Any  # () bool, |θ| exceeded the fall angle
     diverged: Any  # () bool, the state became non-finite (counted as a failure)
@@ -120,6 +145,10 @@ class Summary(NamedTuple):
     max_slip: Any  # () m/s, max over both wheels of |slip|, up to the fall
     tracking_rms: Any  # () m/s, RMS of V − V_ref over the periods before the fall
     final_x: Any  # () m
+    distance: Any  # () m, ∫ V dt over the periods before the fall (along the heading)
+    ref_distance: Any  # () m, ∫ V_ref dt over the whole run
+    final_speed_error: Any  # () m/s, mean V − V_ref over the last TASK_WINDOW_S (see summary_result)
+    task_done: Any  # () bool, the task outcome (class docstring)
 
 
 class SummaryAcc(NamedTuple):
@@ -133,42 +162,87 @@ class SummaryAcc(NamedTuple):
     fall_time: Any  # () s
     final_x: Any  # () m
     stopped: Any  # () bool
+    sum_v: Any  # () m/s, Σ V over the periods alive
+    sum_v_ref: Any  # () m/s, Σ V_ref over every period
+    periods: Any  # () every period
+    window_start: Any  # () s, the settling window holds the periods ending after this time
+    window_err: Any  # () m/s, Σ (V − V_ref) over the periods alive in the window
+    window_periods: Any  # () periods alive in the window
+    last_err: Any  # () m/s, V − V_ref of the last period alive
 
 
-def summary_init() -> SummaryAcc:
-    """The summary reduction's state before the first period: every maximum, sum and count 0,
-    not diverged, not stopped (float and bool () arrays of the precision in force)."""
+def summary_init(duration) -> SummaryAcc:
+    """The summary reduction's state before the first period of a run of ``duration`` s: every
+    maximum, sum and count 0, not diverged, not stopped (float and bool () arrays of the
+    precision in force); the settling window is the last :data:`TASK_WINDOW_S` of it."""
     zero, no = jnp.zeros(()), jnp.zeros((), bool)
-    return SummaryAcc(zero, zero, zero, zero, no, zero, zero, no)
+    window_start = jnp.asarray(duration, zero.dtype) - TASK_WINDOW_S
+    return SummaryAcc(zero, zero, zero, zero, no, zero, zero, no, zero, zero, zero, window_start,
+                      zero, zero, zero)
 
 
 def summary_update(acc: SummaryAcc, row: Trajectory, was_stopped, diverged_now) -> SummaryAcc:
     """Fold one period's row in. ``was_stopped``: () bool, the run had stopped before this period
     (nothing is counted then); ``diverged_now``: () bool, the state became non-finite in it."""
     alive = ~was_stopped
+    err = row.v - row.v_ref
+    # a margin of 0.1 ms (well under a control period, well over float32 rounding of t ≈ 10 s)
+    # so that the rounding of t = (k + 1) dt never moves the period at the window's edge across
+    in_window = alive & (row.t > acc.window_start + 1e-4)
     return SummaryAcc(
         max_pitch=jnp.where(alive, jnp.maximum(acc.max_pitch, jnp.abs(row.pitch)), acc.max_pitch),
         max_slip=jnp.where(alive, jnp.maximum(acc.max_slip, jnp.max(jnp.abs(row.slip))),
                            acc.max_slip),
-        sq_err=acc.sq_err + jnp.where(alive, (row.v - row.v_ref) ** 2, 0.0),
+        sq_err=acc.sq_err + jnp.where(alive, err**2, 0.0),
         alive=acc.alive + alive,
         diverged=acc.diverged | diverged_now,
         fall_time=jnp.where(row.fallen & alive, row.t, acc.fall_time),
         final_x=row.x,
         stopped=row.fallen,
+        sum_v=acc.sum_v + jnp.where(alive, row.v, 0.0),
+        sum_v_ref=acc.sum_v_ref + row.v_ref,
+        periods=acc.periods + 1,
+        window_start=acc.window_start,
+        window_err=acc.window_err + jnp.where(in_window, err, 0.0),
+        window_periods=acc.window_periods + in_window,
+        last_err=jnp.where(alive, err, acc.last_err),
     )
 
 
+def task_done(fell, diverged, distance, ref_distance, final_speed_error):
+    """The task outcome (:class:`Summary`): upright, at least :data:`TASK_DISTANCE_FRACTION` of
+    the reference's distance (in its direction) and the final speed error within
+    :data:`TASK_SPEED_TOLERANCE` m/s. Elementwise, traceable."""
+    progress = jnp.where(ref_distance >= 0, distance >= TASK_DISTANCE_FRACTION * ref_distance,
+                         distance <= TASK_DISTANCE_FRACTION * ref_distance)
+    return ~fell & ~diverged & progress & (jnp.abs(final_speed_error) <= TASK_SPEED_TOLERANCE)
+
+
 def summary_result(acc: SummaryAcc, duration) -> Summary:
-    """The :class:`Summary` of a run of ``duration`` seconds from its final accumulator."""
+    """The :class:`Summary` of a run of ``duration`` seconds from its final accumulator.
+
+    ``final_speed_error`` is the mean of V − V_ref over the periods alive in the settling window;
+    a run that stopped before the window opened has none there and reports its last period's
+    error instead (it failed the task anyway)."""
+    dt = duration / jnp.maximum(acc.periods, 1.0)
+    fell = acc.stopped & ~acc.diverged
+    distance = acc.sum_v * dt
+    ref_distance = acc.sum_v_ref * dt
+    final_speed_error = jnp.where(acc.window_periods > 0,
+                                  acc.window_err / jnp.maximum(acc.window_periods, 1.0),
+                                  acc.last_err)
     return Summary(
-        fell=acc.stopped & ~acc.diverged,
+        fell=fell,
         diverged=acc.diverged,
         fall_time=jnp.where(acc.stopped, acc.fall_time, duration),
         max_abs_pitch=acc.max_pitch,
         max_slip=acc.max_slip,
         tracking_rms=jnp.sqrt(acc.sq_err / jnp.maximum(acc.alive, 1.0)),
         final_x=acc.final_x,
+        distance=distance,
+        ref_distance=ref_distance,
+        final_speed_error=final_speed_error,
+        task_done=task_done(fell, acc.diverged, distance, ref_distance, final_speed_error),
     )
 
 
@@ -183,7 +257,7 @@ def summarize(traj: Trajectory) -> Summary:
         row, stopped_before, bad = inputs
         return summary_update(acc, row, stopped_before, bad), None
 
-    acc, _ = jax.lax.scan(body, summary_init(), (rows, was_stopped, diverged))
+    acc, _ = jax.lax.scan(body, summary_init(traj.t[-1]), (rows, was_stopped, diverged))
     return summary_result(acc, traj.t[-1])
 
 
@@ -424,7 +498,9 @@ def simulate_summary(
     def reduce(acc, row, k, was_stopped, bad):
         return summary_update(acc, row, was_stopped, bad)
 
+    duration = steps * as_controller(controller)[0].control_period()
     acc = simulate_reduce(plant_name, initial_state, reference, steps, robot, surface, controller,
-                          reduce, summary_init(), sensors, key, smoothing, substeps=substeps,
-                          fall_angle=fall_angle, unroll=unroll, temperature=temperature)
-    return summary_result(acc, steps * as_controller(controller)[0].control_period())
+                          reduce, summary_init(duration), sensors, key, smoothing,
+                          substeps=substeps, fall_angle=fall_angle, unroll=unroll,
+                          temperature=temperature)
+    return summary_result(acc, duration)

@@ -10,9 +10,10 @@ Signs and units (SI; the conventions of :mod:`twipjax.control.interface`)::
 
     ω_i    = unwrap(Δφ_rel,i) / dt + θ̇_gyro                 rad/s  (the paper law's "gyro" source)
     V_w    = r (ω_L + ω_R) / 2                                m/s    wheel speed
+    V̄_w,k  = V̄_w,k−1 + dt / (τ_w + dt) (V_w − V̄_w,k−1)        m/s    its low-pass (slip estimate)
     V̇_imu  = eq. (7) inverted with θ̈ = Δθ̇_gyro / dt          m/s²
-    V̂_k    = V̂_{k−1} + dt V̇_imu + (dt / τ_V) (V_w − V̂_{k−1})  m/s    complementary filter
-    λ̂      = |V̂ − V_w| / max(|V̂|, |V_w|, ε)                          slip ratio, eq. (4)
+    V̂_k    = V̂_{k−1} + dt V̇_imu + (dt / τ_V) (V̄_w − V̂_{k−1})  m/s    complementary filter
+    λ̂      = |V̂ − V̄_w| / max(|V̂|, |V̄_w|, v₀)                        slip ratio, eq. (4)
     g      = 1 − S((λ̂ − λ*) / w)                                      traction gate in [0, 1]
     τ_bal  = −k_θ θ − k_θ̇ θ̇,   τ_vel = −k_e (V_w − V_ref) − k_ξ ξ        N·m
     ξ_k    = ξ_{k−1} + dt g (V_w − V_ref)                     m      (the integral pauses with g)
@@ -27,6 +28,18 @@ temperature (0: the exact ramp). ``K = [k_θ, k_e, k_θ̇, k_ξ]`` is the LQR ga
 The balance torque is never reduced (only the velocity part is), so the layer does not trade
 balance for traction; its slip estimate needs V̂, which the IMU's integrated acceleration gives
 only for as long as the complementary filter trusts it (``τ_V``).
+
+Sensing. One count of a 4096-count encoder differenced over one 1 ms period is 1.5 rad/s of
+wheel rate (0.14 m/s of V_w), so the raw V_w of a robot at rest jitters by a few cm/s. Eq. (4)
+divides by the larger speed, which is that jitter at rest: with a floor of 1 mm/s the estimated
+slip ratio of a standing robot is ≈ 1, the gate stays shut and the robot never drives (measured:
+−0.2 m in the paper's 8 s acceleration scenario under ``realistic_sensors()``, against 10.9 m
+with ideal sensors). The slip estimate therefore reads a low-passed wheel speed V̄_w
+(``wheel_speed_time_constant`` τ_w = 20 ms) and floors the slip ratio's denominator at
+``slip_speed_floor`` v₀ = 0.5 m/s, below which a slip *ratio* means nothing: there λ̂ is the slip
+velocity over v₀, so a wheel spinning 50 mm/s ahead of a standing chassis reads λ̂ = 0.1 = λ*.
+The velocity loop keeps the raw V_w (a 20 ms lag there is a different LQR: measured, it alone
+carries the ideal-sensor acceleration ice without the traction layer).
 """
 
 from __future__ import annotations
@@ -64,6 +77,8 @@ class LQRParams(NamedTuple):
     torque_max: Any  # () N·m, per-motor limit (the commands are clipped to it)
     dt: Any  # () s, control period
     encoder_period: Any = ENCODER_PERIOD  # () rad, encoder wrap period (0: none)
+    wheel_speed_time_constant: Any = 0.02  # () s, τ_w of the slip estimate's V_w low-pass (0: none)
+    slip_speed_floor: Any = 0.5  # () m/s, v₀, the slip ratio's smallest denominator (> 0)
 
 
 class LQRState(NamedTuple):
@@ -71,6 +86,7 @@ class LQRState(NamedTuple):
 
     encoder: Any  # (2,) rad, last relative encoder reading
     pitch_rate: Any  # () rad/s, last gyro pitch rate
+    wheel_speed: Any  # () m/s, V̄_w, V_w low-passed
     velocity: Any  # () m/s, V̂
     vel_integral: Any  # () m, ξ
     yaw_integral: Any  # () rad
@@ -86,6 +102,7 @@ class LQRInfo(NamedTuple):
     slip_ratio: Any  # () λ̂
     velocity: Any  # () m/s, V̂
     v_wheel: Any  # () m/s, V_w
+    wheel_speed: Any  # () m/s, V̄_w (the slip estimate's)
 
 
 def lqr_params(robot: RobotParams | None = None, q=DEFAULT_Q, r: float = DEFAULT_R,
@@ -117,11 +134,12 @@ def validate_lqr(params: LQRParams) -> LQRParams:
         raise ValueError(f"LQR field 'yaw_gains': expected 2 numbers >= 0, got "
                          f"{np.asarray(values['yaw_gains']).tolist()}")
     for name in ("slip_threshold", "slip_width", "velocity_time_constant", "wheel_radius",
-                 "torque_max", "dt"):
+                 "torque_max", "dt", "slip_speed_floor"):
         if np.ndim(values[name]) != 0 or values[name] <= 0:
             raise ValueError(f"LQR field {name!r}: must be a scalar > 0, got {values[name]}")
-    if values["encoder_period"] < 0:
-        raise ValueError(f"LQR field 'encoder_period': must be >= 0, got {values['encoder_period']}")
+    for name in ("encoder_period", "wheel_speed_time_constant"):
+        if np.ndim(values[name]) != 0 or values[name] < 0:
+            raise ValueError(f"LQR field {name!r}: must be a scalar >= 0, got {values[name]}")
     return LQRParams(**values)
 
 
@@ -132,6 +150,7 @@ def lqr_init(measurement: Measurement, params: LQRParams, wheel_rate=(0.0, 0.0))
     return LQRState(
         encoder=measurement.encoder - params.dt * (wheel_rate - measurement.pitch_rate),
         pitch_rate=measurement.pitch_rate,
+        wheel_speed=params.wheel_radius * jnp.mean(wheel_rate),
         velocity=params.wheel_radius * jnp.mean(wheel_rate),
         vel_integral=zero, yaw_integral=zero)
 
@@ -149,13 +168,15 @@ def lqr_step(state: LQRState, measurement: Measurement, reference: Reference, pa
     d_enc = unwrap_increment(measurement.encoder - state.encoder, params.encoder_period)
     wheel_rate = d_enc / dt + measurement.pitch_rate
     v_wheel = params.wheel_radius * jnp.mean(wheel_rate)
+    wheel_speed = state.wheel_speed + dt / (params.wheel_speed_time_constant + dt) * (
+        v_wheel - state.wheel_speed)
     pitch_acc = (measurement.pitch_rate - state.pitch_rate) / dt
     v_dot = chassis_acceleration(measurement.imu_acc, measurement.pitch, measurement.pitch_rate,
                                  pitch_acc, params.imu_offset)
     velocity = (state.velocity + dt * v_dot
-                + dt / params.velocity_time_constant * (v_wheel - state.velocity))
-    slip_ratio = jnp.abs(velocity - v_wheel) / jnp.maximum(
-        jnp.maximum(jnp.abs(velocity), jnp.abs(v_wheel)), 1e-3)
+                + dt / params.velocity_time_constant * (wheel_speed - state.velocity))
+    slip_ratio = jnp.abs(velocity - wheel_speed) / jnp.maximum(
+        jnp.maximum(jnp.abs(velocity), jnp.abs(wheel_speed)), params.slip_speed_floor)
     gate = traction_gate(slip_ratio, params, temperature)
 
     e_v = v_wheel - reference.v_ref
@@ -170,9 +191,11 @@ def lqr_step(state: LQRState, measurement: Measurement, reference: Reference, pa
     torques = jnp.clip(jnp.stack([0.5 * (tau - u_yaw), 0.5 * (tau + u_yaw)]),
                        -params.torque_max, params.torque_max)
     new_state = LQRState(encoder=measurement.encoder, pitch_rate=measurement.pitch_rate,
-                         velocity=velocity, vel_integral=vel_integral, yaw_integral=yaw_integral)
+                         wheel_speed=wheel_speed, velocity=velocity, vel_integral=vel_integral,
+                         yaw_integral=yaw_integral)
     info = LQRInfo(tau=tau, tau_balance=tau_balance, tau_velocity=tau_velocity,
-                   traction_gate=gate, slip_ratio=slip_ratio, velocity=velocity, v_wheel=v_wheel)
+                   traction_gate=gate, slip_ratio=slip_ratio, velocity=velocity, v_wheel=v_wheel,
+                   wheel_speed=wheel_speed)
     return new_state, torques, info
 
 

@@ -341,7 +341,8 @@ def run_sample(index, seed: int, dist: Distributions, nominal: RobotParams, cont
 
     ``controllers`` is a :class:`~twipjax.control.interface.Controller` whose ``params`` are
     stacked along a leading controller axis (:func:`~twipjax.control.interface.stack_params`), or
-    the paper's ``ControllerParams`` stacked so (shorthand for the paper's law).
+    the paper's ``ControllerParams`` stacked so (shorthand for the paper's law). A law with no
+    parameters (``params={}``, a fixed hand-written law) has one set: its outcome's axis is (1,).
     ``evaluate`` (default :func:`twipjax.sim.simulate_summary`) reduces one run; it is called as
     ``evaluate(plant, init, reference, steps, robot, surface, controller, sensors, key)``.
     ``sensors`` (a :class:`SensorConfig`, possibly traced) replaces the sampled sensors: the
@@ -372,6 +373,8 @@ def run_sample(index, seed: int, dist: Distributions, nominal: RobotParams, cont
     def one(ctrl):
         return evaluate(plant, init, reference, steps, robot, surface, ctrl, sensors, k_noise)
 
+    if not jax.tree.leaves(controllers):  # a fixed law (no parameters): one set, a (1,) axis
+        return p, jax.tree.map(lambda a: jnp.expand_dims(a, 0), one(controllers))
     return p, jax.vmap(one)(controllers)
 
 
@@ -395,20 +398,36 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
 
 
 def summarize(outcomes: dict, names: list[str], quantiles=(0.05, 0.25, 0.5, 0.75, 0.95)) -> dict:
-    """Survival with Wilson intervals and quantiles per controller (host-side numpy).
+    """Survival and the task outcome, each with Wilson intervals, and quantiles per controller
+    (host-side numpy).
 
     ``outcomes`` maps each :class:`twipjax.sim.Summary` field to an (N, C) array. A diverged or
-    non-finite sample counts as a failure and is left out of the quantiles.
+    non-finite sample counts as a failure (of survival and of the task) and is left out of the
+    quantiles. ``task_done`` counts the runs that did the task upright
+    (:func:`twipjax.sim.task_done`); ``abs_final_speed_error_mps`` gives the quantiles of
+    |V − V_ref| over each run's last second, and ``distance_ratio`` those of ∫V dt / ∫V_ref dt
+    over the samples whose reference moved at least 1 m.
     """
     fell = np.asarray(outcomes["fell"], bool)
     diverged = np.asarray(outcomes["diverged"], bool)
+    task = np.asarray(outcomes["task_done"], bool)
     metrics = {k: np.asarray(outcomes[k], float) for k in ("max_abs_pitch", "max_slip",
-                                                           "tracking_rms")}
-    finite = np.all([np.isfinite(v) for v in metrics.values()], axis=0)
+                                                           "tracking_rms", "final_speed_error")}
+    distance = np.asarray(outcomes["distance"], float)
+    ref_distance = np.asarray(outcomes["ref_distance"], float)
+    finite = np.all([np.isfinite(v) for v in metrics.values()] + [np.isfinite(distance)], axis=0)
     diverged = diverged | ~finite
+    renamed = {"max_abs_pitch": "max_abs_pitch_deg", "max_slip": "max_slip_mps",
+               "tracking_rms": "tracking_rms_mps", "final_speed_error": "abs_final_speed_error_mps"}
     out = {}
+
+    def quantiles_of(v):
+        return {f"q{int(q * 100):02d}": (float(np.quantile(v, q)) if v.size else None)
+                for q in quantiles}
+
     for c, name in enumerate(names):
         ok = ~fell[:, c] & ~diverged[:, c]
+        done = task[:, c] & ok
         n = len(ok)
         good = ~diverged[:, c]
         entry = {
@@ -416,18 +435,19 @@ def summarize(outcomes: dict, names: list[str], quantiles=(0.05, 0.25, 0.5, 0.75
             "survived": int(ok.sum()),
             "survival_rate": float(ok.mean()) if n else float("nan"),
             "survival_wilson95": list(wilson_interval(int(ok.sum()), n)),
+            "task_done": int(done.sum()),
+            "task_rate": float(done.mean()) if n else float("nan"),
+            "task_wilson95": list(wilson_interval(int(done.sum()), n)),
             "diverged": int(diverged[:, c].sum()),
         }
         for key, values in metrics.items():
             v = values[good, c]
             if key == "max_abs_pitch":
                 v = np.degrees(v)
-                key = "max_abs_pitch_deg"
-            elif key == "max_slip":
-                key = "max_slip_mps"
-            else:
-                key = "tracking_rms_mps"
-            entry[key] = {f"q{int(q * 100):02d}": (float(np.quantile(v, q)) if v.size else None)
-                          for q in quantiles}
+            elif key == "final_speed_error":
+                v = np.abs(v)
+            entry[renamed[key]] = quantiles_of(v)
+        moved = good & (np.abs(ref_distance[:, c]) >= 1.0)
+        entry["distance_ratio"] = quantiles_of(distance[moved, c] / ref_distance[moved, c])
         out[name] = entry
     return out

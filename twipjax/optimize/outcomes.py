@@ -2,6 +2,18 @@
 
 They are the :class:`twipjax.sim.Summary` reduction (:func:`twipjax.sim.summarize`) in the units
 of the paper's tables: every metric stops counting at the fall (|θ| > 50°), whose period counts.
+
+Survival and the task
+---------------------
+Survival (not ``fell``) alone ranks a law that stands still first: it never falls. Every study
+therefore reports the **task outcome** beside it, ``task_done``: the run is upright to the end,
+it travelled (∫V dt along its heading) at least ``sim.TASK_DISTANCE_FRACTION`` = 0.5 of the
+reference's distance ∫V_ref dt, and its mean speed error V − V_ref over the last
+``sim.TASK_WINDOW_S`` = 1 s is within ``sim.TASK_SPEED_TOLERANCE`` = 0.25 m/s. The progress bound
+fails a law that does not drive (0 of the reference's 13 m in the paper's acceleration scenario);
+the speed bound fails one that does not stop when told to (the deceleration scenario's V_ref = 0
+after 3 s) or never reaches the set-point. A reference that stays at 0 asks only to balance:
+standing still then does the task.
 """
 
 from __future__ import annotations
@@ -20,7 +32,10 @@ class Outcome(NamedTuple):
     the run; ``fall_time_s``: () s, the time of that period, or the run's duration if it never
     fell (never NaN); ``max_abs_pitch_deg``: () deg, the largest |θ|; ``max_wheel_slip_mps``:
     () m/s, the largest wheel slip |wheel-centre velocity − r ω| over both wheels;
-    ``final_position_m``: () m, the axle's X at the end of the run, or at the fall.
+    ``final_position_m``: () m, the axle's X at the end of the run, or at the fall;
+    ``task_done``: () bool, the task outcome (module docstring); ``distance_m``: () m, ∫V dt up
+    to the fall; ``ref_distance_m``: () m, ∫V_ref dt over the run; ``final_speed_error_mps``:
+    () m/s, the mean V − V_ref over the run's last second.
     """
 
     fell: Any  # () bool, fell or diverged (the run stopped)
@@ -28,6 +43,10 @@ class Outcome(NamedTuple):
     max_abs_pitch_deg: Any  # () deg
     max_wheel_slip_mps: Any  # () m/s, max over both wheels of |wheel-centre velocity − r ω|
     final_position_m: Any  # () m, axle X at the end (or at the fall)
+    task_done: Any  # () bool, upright, drove and tracked (module docstring)
+    distance_m: Any  # () m, ∫ V dt up to the fall
+    ref_distance_m: Any  # () m, ∫ V_ref dt
+    final_speed_error_mps: Any  # () m/s, mean V − V_ref over the last second
 
 
 def outcome(traj: Trajectory) -> Outcome:
@@ -40,4 +59,8 @@ def outcome(traj: Trajectory) -> Outcome:
         max_abs_pitch_deg=jnp.degrees(s.max_abs_pitch),
         max_wheel_slip_mps=s.max_slip,
         final_position_m=s.final_x,
+        task_done=s.task_done,
+        distance_m=s.distance,
+        ref_distance_m=s.ref_distance,
+        final_speed_error_mps=s.final_speed_error,
     )

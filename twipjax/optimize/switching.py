@@ -127,7 +127,7 @@ def simulate_switching_metrics(plant_name, initial_state, reference, steps, robo
     pitch0 = sim.get_plant(plant_name).kinematics(initial_state, initial_state, jnp.zeros(2),
                                                   jnp.ones(()), robot, dt).pitch
     acc0 = _Acc(pitch0, zero, zero, zero, zero, zero,
-                zero, zero, zero, zero, no, minus, minus, sim.summary_init())
+                zero, zero, zero, zero, no, minus, minus, sim.summary_init(steps * dt))
 
     def reduce(acc: _Acc, row, k, was_stopped, bad):
         alive = ~was_stopped
