@@ -159,22 +159,30 @@ def survival_cell(cell: dict, bold: bool = False) -> str:
     return interval_text(cell["survival"], cell["survival_ci95"], 2, bold)
 
 
+def task_cell(cell: dict, bold: bool = False) -> str:
+    """A realistic-matrix cell's task outcome (32 trials): "0.812 [0.65, 0.91]"."""
+    return interval_text(cell["task_rate"], cell["task_ci95"], 2, bold)
+
+
 def render_realistic_matrix(_: str = "") -> str:
-    """The paper's 4 × 3 matrix under realistic sensors, from ``outcomes.json["realistic"]``."""
+    """The paper's 4 × 3 matrix under realistic sensors, from ``outcomes.json["realistic"]``:
+    each cell's task outcome and survival (bold: the one best task rate of a row)."""
     doc = load(RESULTS / "reproduce_paper" / "outcomes.json")
     cells = {(c["scenario"], c["controller"]): c for c in doc["realistic"]}
     trials = {c["trials"] for c in doc["realistic"]}
-    lines = ["| scenario | pid | mtte | proposed | paper (pid / mtte / proposed) |",
+    lines = ["| scenario | pid: task / survival | mtte: task / survival | "
+             "proposed: task / survival | paper (pid / mtte / proposed) |",
              "|---|---|---|---|---|"]
     for s in SCENARIOS:
-        best = max(cells[(s, c)]["survival"] for c in CONTROLLERS)
-        row = [survival_cell(cells[(s, c)], bold=cells[(s, c)]["survival"] == best and best > 0
-                             and sum(cells[(s, k)]["survival"] == best for k in CONTROLLERS) == 1)
-               for c in CONTROLLERS]
+        best = max(cells[(s, c)]["task_rate"] for c in CONTROLLERS)
+        unique = sum(cells[(s, k)]["task_rate"] == best for k in CONTROLLERS) == 1
+        row = [f"{task_cell(cells[(s, c)], cells[(s, c)]['task_rate'] == best and best > 0 and unique)}"
+               f" / {survival_cell(cells[(s, c)])}" for c in CONTROLLERS]
         lines.append(f"| {s} | {' | '.join(row)} | {PAPER_OUTCOME[s]} |")
     lines.append("")
-    lines.append(f"Survival of {'/'.join(str(t) for t in sorted(trials))} seeded trials per cell, "
-                 "Wilson 95 % intervals.")
+    lines.append(f"Task done (upright, drove and tracked: [the task outcome](monte_carlo.md#the-task-"
+                 f"outcome)) / survival of {'/'.join(str(t) for t in sorted(trials))} seeded "
+                 "trials per cell, Wilson 95 % intervals.")
     return "\n".join(lines)
 
 
@@ -215,16 +223,25 @@ def wilson_cell(summary: dict, bold: bool = False) -> str:
     return interval_text(summary["survival_rate"], summary["survival_wilson95"], 3, bold)
 
 
+def task_wilson_cell(summary: dict, bold: bool = False) -> str:
+    """A Monte-Carlo controller summary's task outcome: "0.880 [0.865, 0.894]"."""
+    return interval_text(summary["task_rate"], summary["task_wilson95"], 3, bold)
+
+
 def render_paper_ice(_: str = "") -> str:
     """Survival on the paper's ice under uncertainty, one row per scenario profile."""
-    lines = ["| scenario | samples | pid | mtte | proposed |", "|---|---|---|---|---|"]
+    lines = ["| scenario | samples | outcome | pid | mtte | proposed |", "|---|---|---|---|---|---|"]
     for scenario in ("acceleration", "deceleration"):
         doc = load(RESULTS / "monte_carlo_paper_ice" / scenario / "summary.json")
         ctrl = doc["controllers"]
-        best = max(ctrl[c]["survival_rate"] for c in CONTROLLERS)
-        cells = [wilson_cell(ctrl[c], bold=ctrl[c]["survival_rate"] == best) for c in CONTROLLERS]
-        lines.append(f"| {doc['config']['scenario']} | {grouped(doc['samples'])} | {' | '.join(cells)} |")
-    lines += ["", "Survival with Wilson 95 % intervals."]
+        best = max(ctrl[c]["task_rate"] for c in CONTROLLERS)
+        cells = [task_wilson_cell(ctrl[c], bold=ctrl[c]["task_rate"] == best) for c in CONTROLLERS]
+        lines.append(f"| {doc['config']['scenario']} | {grouped(doc['samples'])} | task done | "
+                     f"{' | '.join(cells)} |")
+        cells = [wilson_cell(ctrl[c]) for c in CONTROLLERS]
+        lines.append(f"| | | survival | {' | '.join(cells)} |")
+    lines += ["", "The task outcome (upright, drove and tracked) and survival, each with its "
+              "Wilson 95 % interval; bold: the best task rate."]
     return "\n".join(lines)
 
 
@@ -239,15 +256,17 @@ def render_mc_summary(study: str) -> str:
              f"{cfg['duration_s']:g} s, seed {cfg['seed']}; {sci(doc['env_steps_per_s'])} env-steps/s "
              f"in {doc['wall_time_s']:.0f} s on {machine_of(doc)} (chunks of "
              f"{grouped(doc['chunk_size'])}, peak host memory {doc['peak_host_rss_mb']:.0f} MB).", "",
-             "| controller | survived | survival [Wilson 95 %] | max \\|θ\\| q50 / q95 (deg) | "
-             "max slip q95 (m/s) | tracking RMS q50 (m/s) | diverged |",
-             "|---|---|---|---|---|---|---|"]
-    best = max(v["survival_rate"] for v in doc["controllers"].values())
+             "| controller | task done [Wilson 95 %] | survival [Wilson 95 %] | "
+             "max \\|θ\\| q50 / q95 (deg) | max slip q95 (m/s) | tracking RMS q50 (m/s) | "
+             "\\|final speed error\\| q95 (m/s) | diverged |",
+             "|---|---|---|---|---|---|---|---|"]
+    best = max(v["task_rate"] for v in doc["controllers"].values())
     for name, c in doc["controllers"].items():
         pitch = c["max_abs_pitch_deg"]
-        lines.append(f"| {name} | {grouped(c['survived'])} | {wilson_cell(c, c['survival_rate'] == best)} | "
+        lines.append(f"| {name} | {task_wilson_cell(c, c['task_rate'] == best)} | {wilson_cell(c)} | "
                      f"{pitch['q50']:.2f} / {pitch['q95']:.1f} | {c['max_slip_mps']['q95']:.2f} | "
-                     f"{c['tracking_rms_mps']['q50']:.3f} | {c['diverged']} |")
+                     f"{c['tracking_rms_mps']['q50']:.3f} | "
+                     f"{c['abs_final_speed_error_mps']['q95']:.3f} | {c['diverged']} |")
     return "\n".join(lines)
 
 
@@ -259,6 +278,7 @@ def render_readme_results(_: str = "") -> str:
     judged = [r["agrees_with_paper"] for r in out["results"] if r["agrees_with_paper"] is not None]
     mc = load(RESULTS / "monte_carlo" / "summary.json")
     surv = {c: mc["controllers"][c]["survival_rate"] for c in CONTROLLERS}
+    task = {c: mc["controllers"][c]["task_rate"] for c in CONTROLLERS}
     ice = {s: load(RESULTS / "monte_carlo_paper_ice" / s / "summary.json")
            for s in ("acceleration", "deceleration")}
     tune = load(RESULTS / "tune" / "summary.json")
@@ -278,19 +298,26 @@ def render_readme_results(_: str = "") -> str:
          f"acceleration ice at {runs[('acceleration', 'pid')]['fall_time_s']:.2f} s"),
         ("The same, realistic sensors",
          "docs/guide/reproduction.md#the-papers-matrix-under-realistic-sensors",
-         "proposed survives " + ", ".join(
-             f"{s} {real[(s, 'proposed')]['survival']:.3f}" for s in SCENARIOS)),
+         "proposed does the task (survives) in " + ", ".join(
+             f"{s} {real[(s, 'proposed')]['task_rate']:.3f} ({real[(s, 'proposed')]['survival']:.3f})"
+             for s in SCENARIOS)),
         ("Sensor tolerance", "docs/guide/sensing.md#sensor-tolerance",
          f"encoder resolution decides mtte (cliff {cliff:,.0f} counts/rev)".replace(",", " ")),
         (f"Monte-Carlo, {grouped(mc['samples'])} random surfaces", "docs/guide/monte_carlo.md",
-         "survival " + " / ".join(f"{c} {surv[c]:.3f}" for c in CONTROLLERS)),
-        ("The paper's ice under model and sensor uncertainty",
+         "task done " + " / ".join(f"{c} {task[c]:.3f}" for c in CONTROLLERS)
+         + "; survival " + " / ".join(f"{c} {surv[c]:.3f}" for c in CONTROLLERS)),
+        ("The paper's ice under model and sensor uncertainty, task done (survival)",
          "docs/guide/reproduction.md#the-papers-ice-under-model-and-sensor-uncertainty",
-         "; ".join(f"{s}: " + " / ".join(f"{c} {ice[s]['controllers'][c]['survival_rate']:.3f}"
-                                        for c in CONTROLLERS) for s in ice)),
+         "; ".join(f"{s}: " + " / ".join(
+             f"{c} {ice[s]['controllers'][c]['task_rate']:.3f} "
+             f"({ice[s]['controllers'][c]['survival_rate']:.3f})" for c in CONTROLLERS)
+             for s in ice)),
         ("Gradient tuning, held out", "docs/guide/tuning.md",
-         f"tuned {held['tuned']['survival_rate']:.3f} against the paper's "
-         f"{held['paper']['survival_rate']:.3f} ({grouped(held['paper']['samples'])} surfaces)"),
+         f"survival: tuned {held['tuned']['survival_rate']:.3f} against the paper's "
+         f"{held['paper']['survival_rate']:.3f} ({grouped(held['paper']['samples'])} surfaces)"
+         + (f"; task done {held['tuned']['task_rate']:.3f} against "
+            f"{held['paper']['task_rate']:.3f}" if "task_rate" in held["paper"] else
+            "; task outcome not measured")),
     ]
     lines = ["| study | result | page |", "|---|---|---|"]
     for name, page, result in rows:
@@ -614,7 +641,8 @@ def render_controller_comparison(_: str = "") -> str:
     trials = next((r["realistic"]["trials"] for r in rows if "realistic" in r), None)
     lines = [f"`experiments/results/controllers/comparison.json`: {mach}, {date}, commit {commit}; "
              f"command {command}. Each cell: the ideal-sensor outcome (upright or fell, largest "
-             f"|θ|) and the survivors of {trials} realistic-sensor trials.", "",
+             f"|θ|, task done or not), then of {trials} realistic-sensor trials the ones that did "
+             "the task and the survivors.", "",
              "| controller | " + " | ".join(scenarios) + " |",
              "|---|" + "---|" * len(scenarios)]
     for n in names:
@@ -622,13 +650,16 @@ def render_controller_comparison(_: str = "") -> str:
         for s in scenarios:
             r = next(x for x in rows if x["controller"] == n and x["scenario"] == s)
             ideal = "fell" if r["ideal"]["fell"] else "upright"
+            task = "task done" if r["ideal"]["task_done"] else "**no task**"
             real = r.get("realistic")
-            tail = f", {real['survived']}/{real['trials']}" if real else ""
-            cells.append(f"{ideal} ({r['ideal']['max_abs_pitch_deg']:.1f}°){tail}")
+            tail = (f"; task {real['task_done']}/{real['trials']}, survived "
+                    f"{real['survived']}/{real['trials']}" if real else "")
+            cells.append(f"{ideal} ({r['ideal']['max_abs_pitch_deg']:.1f}°), {task}{tail}")
         lines.append(f"| {n} | " + " | ".join(cells) + " |")
     studies = doc["studies"]
     mc = studies["monte_carlo_paper_ice"]
-    lines += ["", "Monte-Carlo on the paper's ice (survival, Wilson 95 % interval):", "",
+    lines += ["", "Monte-Carlo on the paper's ice (task done / survival, each with its Wilson "
+              "95 % interval):", "",
               "| controller | " + " | ".join(mc) + " |", "|---|" + "---|" * len(mc)]
     for n in names:
         cells = []
@@ -637,31 +668,43 @@ def render_controller_comparison(_: str = "") -> str:
                 cells.append("not run")
                 continue
             lo, hi = entry["survival_ci95"][n] or (None, None)
-            cells.append(f"{entry['survival'][n]:.3f} [{fixed(lo, 3)}, {fixed(hi, 3)}]")
+            rate = (entry.get("task_rate") or {}).get(n)
+            tlo, thi = (entry.get("task_ci95") or {}).get(n) or (None, None)
+            task = ("task not measured" if rate is None
+                    else f"{rate:.3f} [{fixed(tlo, 3)}, {fixed(thi, 3)}]")
+            cells.append(f"{task} / {entry['survival'][n]:.3f} [{fixed(lo, 3)}, {fixed(hi, 3)}]")
         lines.append(f"| {n} | " + " | ".join(cells) + " |")
     tol = studies["sensor_tolerance"]
     if tol["status"] == "measured" and tol.get("cliffs"):
         channels = list(tol["cliffs"])
-        lines += ["", "Sensor-tolerance cliffs: the first level, from the mildest, at which "
-                  "survival drops below 0.5 (the mildest level itself, e.g. 0 noise or 262 144 "
-                  "counts/rev, when the law falls even there; none when it never does on the "
-                  "grid):", "",
+        task_cliffs = tol.get("task_cliffs") or {}
+        lines += ["", "Sensor-tolerance cliffs: the first level, from the mildest, at which the "
+                  "task outcome / survival drops below 0.5 (the mildest level itself, e.g. 0 "
+                  "noise or 262 144 counts/rev, when the law fails even there; none when it "
+                  "never does on the grid):", "",
                   "| controller | " + " | ".join(channels) + " |",
                   "|---|" + "---|" * len(channels)]
+
+        def level(c):
+            if c is None:
+                return "not run"
+            lvl = c.get("first_failing_level")
+            return "none" if lvl is None else f"{lvl:g}"
+
         for n in names:
             cells = []
             for ch in channels:
                 c = tol["cliffs"][ch].get(n)
                 if c is None:
                     cells.append("not run")
-                else:
-                    lvl = c.get("first_failing_level")
-                    cells.append("none" if lvl is None else f"{lvl:g}")
+                    continue
+                task = level(task_cliffs[ch].get(n)) if ch in task_cliffs else "not measured"
+                cells.append(f"{task} / {level(c)}")
             lines.append(f"| {n} | " + " | ".join(cells) + " |")
     else:
         lines += ["", f"Sensor-tolerance cliffs: not run (`{tol['command']}`)."]
-    lines += ["", "Tuning runs: exact loss and survival on held-out surfaces (lower loss is "
-              "better); the CMA-ES baseline had the same simulation budget:", "",
+    lines += ["", "Tuning runs: exact loss (task done, survival) on held-out surfaces (lower "
+              "loss is better); the CMA-ES baseline had the same simulation budget:", "",
               "| law | steps × batch | initial | tuned | CMA-ES best | paper's proposed | "
               "held-out surfaces |", "|---|---|---|---|---|---|---|"]
     for n, entry in studies["tuning"].items():
@@ -669,7 +712,8 @@ def render_controller_comparison(_: str = "") -> str:
             lines.append(f"| {n} | not run (`{entry['command']}`) | | | | | |")
             continue
         h = entry["held_out"]
-        cells = [f"{h[k]['loss']:.5f} ({h[k]['survival']:.3f})"
+        cells = [f"{h[k]['loss']:.5f} ({fixed(h[k].get('task_rate'), 3)}, "
+                 f"{h[k]['survival']:.3f})"
                  for k in ("initial", "tuned", "cma_es_best", "paper_proposed")]
         lines.append(f"| {n} | {entry['steps']} × {entry['batch']} | " + " | ".join(cells)
                      + f" | {entry['held_out_samples']} |")

@@ -75,11 +75,13 @@ def summary_of(out):
 
 def assert_live_equals_final(postfix, summary, printed):
     assert postfix["n"] == SAMPLES
-    for name in NAMES:
+    for name in NAMES:  # the live "survival/task done" of each law, and the printed summary
         rate = summary["controllers"][name]["survival_rate"]
-        assert postfix[name] == f"{rate:.3f}", (name, postfix, rate)
-        line = re.search(rf"^{name}\s+survival (\S+)", printed, re.M)
+        task = summary["controllers"][name]["task_rate"]
+        assert postfix[name] == f"{rate:.3f}/{task:.3f}", (name, postfix, rate, task)
+        line = re.search(rf"^{name}\s+survival (\S+) .* task done (\S+)", printed, re.M)
         assert line and line.group(1) == f"{rate:.4f}", (name, printed)
+        assert line.group(2) == f"{task:.4f}", (name, printed)
 
 
 @pytest.mark.parametrize("samples,chunk_size,devices,expected", [

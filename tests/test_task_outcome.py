@@ -50,11 +50,13 @@ def test_distance_reference_and_the_last_seconds_error_by_hand():
     assert float(s.ref_distance) == pytest.approx(DT * sum(v_ref), rel=1e-14)  # 3.0 m
     # the last 1 s = the last 4 periods: errors -0.8, -0.2, 0, +0.1
     assert float(s.final_speed_error) == pytest.approx((-0.8 - 0.2 + 0.0 + 0.1) / 4, rel=1e-14)
-    assert bool(s.task_done)  # 2.4 >= 0.5 * 3.0 and |-0.225| <= 0.25
+    assert float(s.final_ref_speed) == 2.0  # the set-point over the last second
+    assert bool(s.task_done)  # 2.4 >= 0.5 * 3.0 and |-0.225| <= 0.25 * 2
     o = outcome(trajectory(v, v_ref))
     assert bool(o.task_done) and float(o.distance_m) == float(s.distance)
     assert float(o.ref_distance_m) == float(s.ref_distance)
     assert float(o.final_speed_error_mps) == float(s.final_speed_error)
+    assert float(o.final_ref_speed_mps) == float(s.final_ref_speed)
 
 
 def test_each_bound_fails_the_task_alone():
@@ -80,20 +82,33 @@ def test_each_bound_fails_the_task_alone():
 
 def test_task_done_elementwise_edges():
     """Exactly at each bound the task is done; just past it, not; a reverse reference asks for
-    distance in its own direction; a zero reference asks only to balance."""
+    distance in its own direction; a zero reference asks only to balance; the speed bound is a
+    quarter of the final set-point's speed, and 0.25 m/s below 1 m/s."""
     f = sim.TASK_DISTANCE_FRACTION
-    tol = sim.TASK_SPEED_TOLERANCE
-    no = jnp.zeros(6, bool)
-    ref = jnp.array([4.0, 4.0, 4.0, -4.0, -4.0, 0.0])
-    dist = jnp.array([f * 4.0, f * 4.0 - 1e-6, 4.0, -f * 4.0, f * 4.0, 0.0])
-    err = jnp.array([tol, 0.0, tol + 1e-6, -tol, 0.0, 0.0])
-    got = np.asarray(sim.task_done(no, no, dist, ref, err)).tolist()
-    assert got == [True, False, False, True, False, True]
-    fell = jnp.array([True, False, False, False, False, False])
-    assert not bool(sim.task_done(fell, no, dist, ref, err)[0])
-    assert not bool(sim.task_done(no, ~no, dist, ref, err)[5])
+    no = jnp.zeros(8, bool)
+    ref = jnp.array([4.0, 4.0, 4.0, -4.0, -4.0, 0.0, 8.0, 8.0])
+    dist = jnp.array([f * 4.0, f * 4.0 - 1e-6, 4.0, -f * 4.0, f * 4.0, 0.0, 8.0, 8.0])
+    v_end = jnp.array([0.4, 1.0, 1.0, -1.0, -1.0, 0.0, 2.0, 2.0])  # the final set-points
+    err = jnp.array([0.25, 0.0, 0.25 + 1e-6, -0.25, 0.0, 0.0, -0.5, 0.5 + 1e-6])
+    got = np.asarray(sim.task_done(no, no, dist, ref, err, v_end)).tolist()
+    assert got == [True, False, False, True, False, True, True, False]
+    np.testing.assert_allclose(sim.speed_tolerance(jnp.array([0.0, -0.5, 1.0, -2.0, 3.0])),
+                               [0.25, 0.25, 0.25, 0.5, 0.75], rtol=1e-15)
+    fell = jnp.array([True] + [False] * 7)
+    assert not bool(sim.task_done(fell, no, dist, ref, err, v_end)[0])
+    assert not bool(sim.task_done(no, ~no, dist, ref, err, v_end)[5])
     assert sim.task_definition() == {"window_s": 1.0, "distance_fraction": 0.5,
-                                     "speed_tolerance_mps": 0.25}
+                                     "speed_fraction": 0.25, "speed_floor_mps": 1.0}
+
+
+def test_the_speed_bound_scales_with_the_final_set_point():
+    """0.4 m/s fast at a 2 m/s set-point is within a quarter of it; the same at 1 m/s is not."""
+    fast = [2.0] * 4 + [2.4] * 4
+    s = sim.summarize(trajectory(fast, [2.0] * 8))
+    assert float(s.final_ref_speed) == 2.0 and float(s.final_speed_error) == pytest.approx(0.4)
+    assert bool(s.task_done)
+    s = sim.summarize(trajectory([1.0] * 4 + [1.4] * 4, [1.0] * 8))
+    assert float(s.final_ref_speed) == 1.0 and not bool(s.task_done)
 
 
 @pytest.fixture(scope="module")

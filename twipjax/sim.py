@@ -118,16 +118,25 @@ TASK_DISTANCE_FRACTION = 0.5
 fraction of the reference's (∫V_ref dt). A law that stands still scores 0 against any reference
 that moves; the laws that track reach 0.82–1.4 of it in the paper's scenarios (the lag of a
 start from rest on the low side, a stop on ice on the high side), so half is far from both."""
-TASK_SPEED_TOLERANCE = 0.25
-"""m/s: the task's tracking bound: |mean of V − V_ref over the last :data:`TASK_WINDOW_S`| must
-be at most this, a quarter of the paper's 1 m/s reference steps (the laws that track settle to
-within 0.15 m/s there). It is what fails a robot that never stops on a stop, or that crawls."""
+TASK_SPEED_FRACTION = 0.25
+"""The task's tracking bound: |mean of V − V_ref over the last :data:`TASK_WINDOW_S`| must be at
+most this fraction of the set-point's speed there, |V_ref|, or of :data:`TASK_SPEED_FLOOR` where
+that is larger: within a quarter of the commanded speed, and within 0.25 m/s (a quarter of the
+paper's 1 m/s reference steps) of a stop or a walking-pace set-point. It is what fails a robot
+that never stops on a stop, or that crawls. The paper's gains settle slowly (a PI velocity loop):
+with ideal sensors the laws that track are 0.12–0.14 m/s above a 2 m/s set-point 5 s after its
+step, and 0.23 m/s at the median of the paper's ice under the Monte-Carlo's model and sensor
+uncertainty, so an absolute 0.25 m/s at 2 m/s would fail 40 % of the upright runs of the paper's
+law there, which drive."""
+TASK_SPEED_FLOOR = 1.0
+"""m/s: the set-point speed below which the tracking bound stays at
+``TASK_SPEED_FRACTION × TASK_SPEED_FLOOR`` = 0.25 m/s."""
 
 
 def task_definition() -> dict:
     """The task outcome's constants, for a result file's configuration (JSON)."""
     return {"window_s": TASK_WINDOW_S, "distance_fraction": TASK_DISTANCE_FRACTION,
-            "speed_tolerance_mps": TASK_SPEED_TOLERANCE}
+            "speed_fraction": TASK_SPEED_FRACTION, "speed_floor_mps": TASK_SPEED_FLOOR}
 
 
 class Summary(NamedTuple):
@@ -136,7 +145,8 @@ class Summary(NamedTuple):
     The *task outcome* ``task_done`` is the run done upright: it did not fall or diverge, it
     travelled at least :data:`TASK_DISTANCE_FRACTION` of the reference's distance (signed, along
     the heading), and its mean speed error over the last :data:`TASK_WINDOW_S` is within
-    :data:`TASK_SPEED_TOLERANCE` (:func:`task_done`)."""
+    :data:`TASK_SPEED_FRACTION` of the set-point's speed there (at least 1 m/s:
+    :data:`TASK_SPEED_FLOOR`) (:func:`task_done`)."""
 
     fell: Any  # () bool, |θ| exceeded the fall angle
     diverged: Any  # () bool, the state became non-finite (counted as a failure)
@@ -148,6 +158,7 @@ class Summary(NamedTuple):
     distance: Any  # () m, ∫ V dt over the periods before the fall (along the heading)
     ref_distance: Any  # () m, ∫ V_ref dt over the whole run
     final_speed_error: Any  # () m/s, mean V − V_ref over the last TASK_WINDOW_S (see summary_result)
+    final_ref_speed: Any  # () m/s, mean V_ref over the same periods
     task_done: Any  # () bool, the task outcome (class docstring)
 
 
@@ -167,8 +178,10 @@ class SummaryAcc(NamedTuple):
     periods: Any  # () every period
     window_start: Any  # () s, the settling window holds the periods ending after this time
     window_err: Any  # () m/s, Σ (V − V_ref) over the periods alive in the window
+    window_ref: Any  # () m/s, Σ V_ref over the periods alive in the window
     window_periods: Any  # () periods alive in the window
     last_err: Any  # () m/s, V − V_ref of the last period alive
+    last_ref: Any  # () m/s, V_ref of the last period alive
 
 
 def summary_init(duration) -> SummaryAcc:
@@ -178,7 +191,7 @@ def summary_init(duration) -> SummaryAcc:
     zero, no = jnp.zeros(()), jnp.zeros((), bool)
     window_start = jnp.asarray(duration, zero.dtype) - TASK_WINDOW_S
     return SummaryAcc(zero, zero, zero, zero, no, zero, zero, no, zero, zero, zero, window_start,
-                      zero, zero, zero)
+                      zero, zero, zero, zero, zero)
 
 
 def summary_update(acc: SummaryAcc, row: Trajectory, was_stopped, diverged_now) -> SummaryAcc:
@@ -204,33 +217,44 @@ def summary_update(acc: SummaryAcc, row: Trajectory, was_stopped, diverged_now) 
         periods=acc.periods + 1,
         window_start=acc.window_start,
         window_err=acc.window_err + jnp.where(in_window, err, 0.0),
+        window_ref=acc.window_ref + jnp.where(in_window, row.v_ref, 0.0),
         window_periods=acc.window_periods + in_window,
         last_err=jnp.where(alive, err, acc.last_err),
+        last_ref=jnp.where(alive, row.v_ref, acc.last_ref),
     )
 
 
-def task_done(fell, diverged, distance, ref_distance, final_speed_error):
+def speed_tolerance(final_ref_speed):
+    """m/s: the task's tracking bound at a final set-point speed (:data:`TASK_SPEED_FRACTION`
+    of max(|V_ref|, :data:`TASK_SPEED_FLOOR`)). Elementwise, traceable."""
+    return TASK_SPEED_FRACTION * jnp.maximum(jnp.abs(final_ref_speed), TASK_SPEED_FLOOR)
+
+
+def task_done(fell, diverged, distance, ref_distance, final_speed_error, final_ref_speed):
     """The task outcome (:class:`Summary`): upright, at least :data:`TASK_DISTANCE_FRACTION` of
     the reference's distance (in its direction) and the final speed error within
-    :data:`TASK_SPEED_TOLERANCE` m/s. Elementwise, traceable."""
+    :func:`speed_tolerance` of the final set-point. Elementwise, traceable."""
     progress = jnp.where(ref_distance >= 0, distance >= TASK_DISTANCE_FRACTION * ref_distance,
                          distance <= TASK_DISTANCE_FRACTION * ref_distance)
-    return ~fell & ~diverged & progress & (jnp.abs(final_speed_error) <= TASK_SPEED_TOLERANCE)
+    tracking = jnp.abs(final_speed_error) <= speed_tolerance(final_ref_speed)
+    return ~fell & ~diverged & progress & tracking
 
 
 def summary_result(acc: SummaryAcc, duration) -> Summary:
     """The :class:`Summary` of a run of ``duration`` seconds from its final accumulator.
 
-    ``final_speed_error`` is the mean of V − V_ref over the periods alive in the settling window;
-    a run that stopped before the window opened has none there and reports its last period's
-    error instead (it failed the task anyway)."""
+    ``final_speed_error`` and ``final_ref_speed`` are the means of V − V_ref and V_ref over the
+    periods alive in the settling window; a run that stopped before the window opened has none
+    there and reports its last period's instead (it failed the task anyway)."""
     dt = duration / jnp.maximum(acc.periods, 1.0)
     fell = acc.stopped & ~acc.diverged
     distance = acc.sum_v * dt
     ref_distance = acc.sum_v_ref * dt
-    final_speed_error = jnp.where(acc.window_periods > 0,
-                                  acc.window_err / jnp.maximum(acc.window_periods, 1.0),
+    in_window = acc.window_periods > 0
+    final_speed_error = jnp.where(in_window, acc.window_err / jnp.maximum(acc.window_periods, 1.0),
                                   acc.last_err)
+    final_ref_speed = jnp.where(in_window, acc.window_ref / jnp.maximum(acc.window_periods, 1.0),
+                                acc.last_ref)
     return Summary(
         fell=fell,
         diverged=acc.diverged,
@@ -242,7 +266,9 @@ def summary_result(acc: SummaryAcc, duration) -> Summary:
         distance=distance,
         ref_distance=ref_distance,
         final_speed_error=final_speed_error,
-        task_done=task_done(fell, acc.diverged, distance, ref_distance, final_speed_error),
+        final_ref_speed=final_ref_speed,
+        task_done=task_done(fell, acc.diverged, distance, ref_distance, final_speed_error,
+                            final_ref_speed),
     )
 
 

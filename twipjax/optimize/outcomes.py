@@ -9,7 +9,8 @@ Survival (not ``fell``) alone ranks a law that stands still first: it never fall
 therefore reports the **task outcome** beside it, ``task_done``: the run is upright to the end,
 it travelled (∫V dt along its heading) at least ``sim.TASK_DISTANCE_FRACTION`` = 0.5 of the
 reference's distance ∫V_ref dt, and its mean speed error V − V_ref over the last
-``sim.TASK_WINDOW_S`` = 1 s is within ``sim.TASK_SPEED_TOLERANCE`` = 0.25 m/s. The progress bound
+``sim.TASK_WINDOW_S`` = 1 s is within ``sim.TASK_SPEED_FRACTION`` = a quarter of the set-point's
+speed there, or of 1 m/s where that is larger (``sim.speed_tolerance``). The progress bound
 fails a law that does not drive (0 of the reference's 13 m in the paper's acceleration scenario);
 the speed bound fails one that does not stop when told to (the deceleration scenario's V_ref = 0
 after 3 s) or never reaches the set-point. A reference that stays at 0 asks only to balance:
@@ -35,7 +36,8 @@ class Outcome(NamedTuple):
     ``final_position_m``: () m, the axle's X at the end of the run, or at the fall;
     ``task_done``: () bool, the task outcome (module docstring); ``distance_m``: () m, ∫V dt up
     to the fall; ``ref_distance_m``: () m, ∫V_ref dt over the run; ``final_speed_error_mps``:
-    () m/s, the mean V − V_ref over the run's last second.
+    () m/s, the mean V − V_ref over the run's last second; ``final_ref_speed_mps``: () m/s, the
+    mean V_ref there.
     """
 
     fell: Any  # () bool, fell or diverged (the run stopped)
@@ -47,6 +49,7 @@ class Outcome(NamedTuple):
     distance_m: Any  # () m, ∫ V dt up to the fall
     ref_distance_m: Any  # () m, ∫ V_ref dt
     final_speed_error_mps: Any  # () m/s, mean V − V_ref over the last second
+    final_ref_speed_mps: Any  # () m/s, mean V_ref over the last second
 
 
 def outcome(traj: Trajectory) -> Outcome:
@@ -63,4 +66,5 @@ def outcome(traj: Trajectory) -> Outcome:
         distance_m=s.distance,
         ref_distance_m=s.ref_distance,
         final_speed_error_mps=s.final_speed_error,
+        final_ref_speed_mps=s.final_ref_speed,
     )
