@@ -86,10 +86,22 @@ def test_main_job_realistic_matrix(tmp_path, capsys):
     assert len(cells) == 12 and len(doc["results"]) == 12
     for c in cells:
         assert set(c) == {"scenario", "controller", "trials", "survived", "survival",
-                          "survival_ci95"}
+                          "survival_ci95", "task_done", "task_rate", "task_ci95"}
         assert c["trials"] == 4 and c["survival"] == c["survived"] / 4
         lo, hi = c["survival_ci95"]
         assert 0 <= lo <= c["survival"] <= hi <= 1
+        # the task is done upright: never more often than the robot survives
+        assert c["task_done"] <= c["survived"] and c["task_rate"] == c["task_done"] / 4
+        lo, hi = c["task_ci95"]
+        assert 0 <= lo <= c["task_rate"] <= hi <= 1
+    task = {(c["scenario"], c["controller"]): c["task_rate"] for c in cells}
+    assert task[("acceleration", "proposed")] == 1.0  # it drives the 13 m through the ice
+    assert task[("acceleration", "pid")] == task[("acceleration", "mtte")] == 0.0  # they fell
+    ideal = {(r["scenario"], r["controller"]): r for r in doc["results"]}
+    assert ideal[("acceleration", "proposed")]["task_done"]
+    assert not ideal[("acceleration", "pid")]["task_done"]  # it fell at 3.7 s
+    # 1 m/s for 3 s, then 2 m/s for 5 s (float32 sums of 8000 periods: 1e-3 covers their rounding)
+    assert ideal[("acceleration", "proposed")]["ref_distance_m"] == pytest.approx(13.0, rel=1e-3)
     by = {(c["scenario"], c["controller"]): c["survival"] for c in cells}
     # the paper's matrix under realistic sensors: pid and mtte fall on the ice, proposed stays up
     for scenario in ("acceleration", "deceleration"):
