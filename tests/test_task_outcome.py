@@ -98,7 +98,19 @@ def test_task_done_elementwise_edges():
     assert not bool(sim.task_done(fell, no, dist, ref, err, v_end)[0])
     assert not bool(sim.task_done(no, ~no, dist, ref, err, v_end)[5])
     assert sim.task_definition() == {"window_s": 1.0, "distance_fraction": 0.5,
-                                     "speed_fraction": 0.25, "speed_floor_mps": 1.0}
+                                     "min_ref_distance_m": 1.0, "speed_fraction": 0.25,
+                                     "speed_floor_mps": 1.0}
+
+
+def test_a_reference_that_barely_moves_asks_only_to_balance():
+    """Below 1 m of reference travel the progress bound does not apply: balancing in place and
+    drifting a millimetre back does the task against a zero reference (and a 0.9 m one), while
+    against 1 m the same 1 mm back does not."""
+    no = jnp.zeros(3, bool)
+    ref = jnp.array([0.0, 0.9, 1.0])
+    dist = jnp.full(3, -1e-3)
+    got = np.asarray(sim.task_done(no, no, dist, ref, jnp.zeros(3), jnp.zeros(3))).tolist()
+    assert got == [True, True, False]
 
 
 def test_the_speed_bound_scales_with_the_final_set_point():

@@ -115,9 +115,14 @@ TASK_WINDOW_S = 1.0
 reference at 3 s of 8, the Monte-Carlo's by 4 s: at least 3 s before it opens)."""
 TASK_DISTANCE_FRACTION = 0.5
 """The task's progress bound: the distance travelled (∫V dt, along the heading) must reach this
-fraction of the reference's (∫V_ref dt). A law that stands still scores 0 against any reference
+fraction of the reference's (∫V_ref dt), in its direction, wherever the reference travels at
+least :data:`TASK_MIN_REF_DISTANCE`. A law that stands still scores 0 against any reference
 that moves; the laws that track reach 0.82–1.4 of it in the paper's scenarios (the lag of a
 start from rest on the low side, a stop on ice on the high side), so half is far from both."""
+TASK_MIN_REF_DISTANCE = 1.0
+"""m: a reference that travels less than this asks only to balance and track its speed: the
+progress bound does not apply (otherwise the drift of a robot balancing in place, a millimetre
+back or forth, would decide the task against a reference of zero distance)."""
 TASK_SPEED_FRACTION = 0.25
 """The task's tracking bound: |mean of V − V_ref over the last :data:`TASK_WINDOW_S`| must be at
 most this fraction of the set-point's speed there, |V_ref|, or of :data:`TASK_SPEED_FLOOR` where
@@ -136,7 +141,8 @@ TASK_SPEED_FLOOR = 1.0
 def task_definition() -> dict:
     """The task outcome's constants, for a result file's configuration (JSON)."""
     return {"window_s": TASK_WINDOW_S, "distance_fraction": TASK_DISTANCE_FRACTION,
-            "speed_fraction": TASK_SPEED_FRACTION, "speed_floor_mps": TASK_SPEED_FLOOR}
+            "min_ref_distance_m": TASK_MIN_REF_DISTANCE, "speed_fraction": TASK_SPEED_FRACTION,
+            "speed_floor_mps": TASK_SPEED_FLOOR}
 
 
 class Summary(NamedTuple):
@@ -182,6 +188,7 @@ class SummaryAcc(NamedTuple):
     window_periods: Any  # () periods alive in the window
     last_err: Any  # () m/s, V − V_ref of the last period alive
     last_ref: Any  # () m/s, V_ref of the last period alive
+    last_t: Any  # () s, the end of the last period folded in (0 before the first)
 
 
 def summary_init(duration) -> SummaryAcc:
@@ -191,7 +198,7 @@ def summary_init(duration) -> SummaryAcc:
     zero, no = jnp.zeros(()), jnp.zeros((), bool)
     window_start = jnp.asarray(duration, zero.dtype) - TASK_WINDOW_S
     return SummaryAcc(zero, zero, zero, zero, no, zero, zero, no, zero, zero, zero, window_start,
-                      zero, zero, zero, zero, zero)
+                      zero, zero, zero, zero, zero, zero)
 
 
 def summary_update(acc: SummaryAcc, row: Trajectory, was_stopped, diverged_now) -> SummaryAcc:
@@ -199,9 +206,9 @@ def summary_update(acc: SummaryAcc, row: Trajectory, was_stopped, diverged_now) 
     (nothing is counted then); ``diverged_now``: () bool, the state became non-finite in it."""
     alive = ~was_stopped
     err = row.v - row.v_ref
-    # a margin of 0.1 ms (well under a control period, well over float32 rounding of t ≈ 10 s)
-    # so that the rounding of t = (k + 1) dt never moves the period at the window's edge across
-    in_window = alive & (row.t > acc.window_start + 1e-4)
+    # half this period as the margin, so that the rounding of t = (k + 1) dt never moves the
+    # period that ends at the window's edge across it, at any control period
+    in_window = alive & (row.t > acc.window_start + 0.5 * (row.t - acc.last_t))
     return SummaryAcc(
         max_pitch=jnp.where(alive, jnp.maximum(acc.max_pitch, jnp.abs(row.pitch)), acc.max_pitch),
         max_slip=jnp.where(alive, jnp.maximum(acc.max_slip, jnp.max(jnp.abs(row.slip))),
@@ -221,6 +228,7 @@ def summary_update(acc: SummaryAcc, row: Trajectory, was_stopped, diverged_now) 
         window_periods=acc.window_periods + in_window,
         last_err=jnp.where(alive, err, acc.last_err),
         last_ref=jnp.where(alive, row.v_ref, acc.last_ref),
+        last_t=jnp.asarray(row.t, acc.last_t.dtype),
     )
 
 
@@ -232,10 +240,12 @@ def speed_tolerance(final_ref_speed):
 
 def task_done(fell, diverged, distance, ref_distance, final_speed_error, final_ref_speed):
     """The task outcome (:class:`Summary`): upright, at least :data:`TASK_DISTANCE_FRACTION` of
-    the reference's distance (in its direction) and the final speed error within
-    :func:`speed_tolerance` of the final set-point. Elementwise, traceable."""
+    the reference's distance in its direction (where it travels at least
+    :data:`TASK_MIN_REF_DISTANCE`) and the final speed error within :func:`speed_tolerance` of the
+    final set-point. Elementwise, traceable."""
+    asks = jnp.abs(ref_distance) >= TASK_MIN_REF_DISTANCE
     progress = jnp.where(ref_distance >= 0, distance >= TASK_DISTANCE_FRACTION * ref_distance,
-                         distance <= TASK_DISTANCE_FRACTION * ref_distance)
+                         distance <= TASK_DISTANCE_FRACTION * ref_distance) | ~asks
     tracking = jnp.abs(final_speed_error) <= speed_tolerance(final_ref_speed)
     return ~fell & ~diverged & progress & tracking
 

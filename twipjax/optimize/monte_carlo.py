@@ -406,7 +406,7 @@ def summarize(outcomes: dict, names: list[str], quantiles=(0.05, 0.25, 0.5, 0.75
     quantiles. ``task_done`` counts the runs that did the task upright
     (:func:`twipjax.sim.task_done`); ``abs_final_speed_error_mps`` gives the quantiles of
     |V − V_ref| over each run's last second, and ``distance_ratio`` those of ∫V dt / ∫V_ref dt
-    over the samples whose reference moved at least 1 m.
+    over the samples whose reference travels at least ``sim.TASK_MIN_REF_DISTANCE`` (1 m).
     """
     fell = np.asarray(outcomes["fell"], bool)
     diverged = np.asarray(outcomes["diverged"], bool)
@@ -447,7 +447,7 @@ def summarize(outcomes: dict, names: list[str], quantiles=(0.05, 0.25, 0.5, 0.75
             elif key == "final_speed_error":
                 v = np.abs(v)
             entry[renamed[key]] = quantiles_of(v)
-        moved = good & (np.abs(ref_distance[:, c]) >= 1.0)
+        moved = good & (np.abs(ref_distance[:, c]) >= sim.TASK_MIN_REF_DISTANCE)
         entry["distance_ratio"] = quantiles_of(distance[moved, c] / ref_distance[moved, c])
         out[name] = entry
     return out

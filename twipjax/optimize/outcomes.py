@@ -13,8 +13,9 @@ reference's distance ∫V_ref dt, and its mean speed error V − V_ref over the 
 speed there, or of 1 m/s where that is larger (``sim.speed_tolerance``). The progress bound
 fails a law that does not drive (0 of the reference's 13 m in the paper's acceleration scenario);
 the speed bound fails one that does not stop when told to (the deceleration scenario's V_ref = 0
-after 3 s) or never reaches the set-point. A reference that stays at 0 asks only to balance:
-standing still then does the task.
+after 3 s) or never reaches the set-point. A reference that travels less than
+``sim.TASK_MIN_REF_DISTANCE`` = 1 m asks only to balance and track its speed: the progress
+bound does not apply, and standing still then does the task.
 """
 
 from __future__ import annotations
