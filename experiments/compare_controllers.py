@@ -185,8 +185,9 @@ def plot(rows, path: Path):
     axes[1].set_xticks(np.arange(len(SCENARIOS)), SCENARIOS)
     axes[0].set_title("Paper scenarios: the paper's three controllers and two user laws "
                       "(hatched: fails with ideal sensors)", fontsize=9)
-    axes[1].legend(fontsize=7, ncol=len(names), loc="lower center")
-    fig.tight_layout()
+    handles, labels = axes[1].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=8, ncol=len(names), loc="lower center")
+    fig.tight_layout(rect=(0, 0.05, 1, 1))
     tmp = path.with_suffix(".tmp.png")
     fig.savefig(tmp, dpi=120)
     plt.close(fig)

@@ -38,7 +38,7 @@ STUDY_FILES = {
     "sensor_tolerance": ["sensor_tolerance/tolerance.json"],
     "monte_carlo": ["monte_carlo/summary.json"],
     "tune": ["tune/summary.json", "tune/heldout_paper/summary.json",
-             "tune/heldout_frozen_default/summary.json"],
+             "tune/heldout_frozen_default/summary.json", "tune/heldout_tuned/summary.json"],
     "tune_full": ["tune_full/summary.json", "yaw_gains_heldout/summary.json"],
     "chattering": ["chattering/results.json"],
     "adaptive_threshold": ["adaptive_threshold/results.json"],
@@ -720,7 +720,55 @@ def render_controller_comparison(_: str = "") -> str:
     return "\n".join(lines)
 
 
+TOLERANCE_FILES = {"sensor_tolerance": "sensor_tolerance/tolerance.json",
+                   "sensor_tolerance_controllers": "sensor_tolerance_controllers/tolerance.json"}
+
+
+def render_tolerance_task(study: str) -> str:
+    """A sensor-tolerance study's task outcome: the cliffs where the task fails before survival
+    does (the law stays up but stops driving or tracking), and the task at the target sensors."""
+    if study not in TOLERANCE_FILES:
+        raise ValueError(f"unknown tolerance study {study!r}; known: {sorted(TOLERANCE_FILES)}")
+    doc = load(RESULTS / TOLERANCE_FILES[study])
+    if "task_cliffs" not in doc:
+        return "Task outcome: not measured in this file."
+    names = [n for n in doc["controllers"] if "/" not in n]
+    lines = ["| controller | channel | task cliff | survival cliff |", "|---|---|---|---|"]
+    differ = 0
+    for channel, per in doc["task_cliffs"].items():
+        for n in names:
+            task, surv = per[n]["interpolated"], doc["cliffs"][channel][n]["interpolated"]
+            if task != surv:
+                differ += 1
+                lines.append(f"| {n} | {channel} | {'none' if task is None else f'{task:.3g}'} | "
+                             f"{'none' if surv is None else f'{surv:.3g}'} |")
+    if not differ:
+        lines = ["Every task cliff equals its survival cliff."]
+    else:
+        lines = [f"Where the task fails before survival does ({differ} of "
+                 f"{len(names) * len(doc['task_cliffs'])} law–channel pairs; everywhere else the "
+                 "two cliffs are equal), levels interpolated where the pooled rate crosses 0.5:",
+                 ""] + lines
+    target = doc["target"]
+    sensors = target["sensors"]
+    lines += ["", f"At the robot-ready target sensors (pitch noise "
+              f"{1e3 * sensors['pitch_noise']:g} mrad, gyro noise {sensors['gyro_noise']:g} rad/s, "
+              f"{sensors['counts_per_rev']:g}-count encoders), task done / survival per profile, "
+              "Wilson 95 %:", "",
+              "| controller | " + " | ".join(doc["profiles"]) + " |",
+              "|---|" + "---|" * len(doc["profiles"])]
+    for n in names:
+        cells = []
+        for p in doc["profiles"]:
+            t = target["survival"][n][p]
+            cells.append(f"{interval_text(t['task'], t['task_wilson95'], 3)} / "
+                         f"{t['survival']:.3f}")
+        lines.append(f"| {n} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 RENDERERS = {
+    "tolerance_task": render_tolerance_task,
     "provenance": render_provenance,
     "realistic_matrix": render_realistic_matrix,
     "paper_outcomes": render_paper_outcomes,

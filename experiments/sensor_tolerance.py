@@ -296,11 +296,12 @@ def plot(path, names, curves):
         ax.grid(alpha=0.3)
     for ax in axes.flat[len(chans):]:
         ax.axis("off")
-    axes.flat[0].legend(fontsize=7)
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 6), fontsize=7)
     fig.suptitle("Survival on the paper's ice vs one sensor imperfection (solid: gyro ω, "
                  "dashed: pitch-differenced ω; Wilson 95 % bands); dotted: task done (gyro ω)",
                  fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.02 + 0.025 * -(-len(labels) // 6), 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 

@@ -356,6 +356,10 @@ def test_tuning_table_and_figures_match_tune_summary_json():
                                     rows["held-out survival (1000 samples, exact law)"][i]).groups()
         assert matches(s["survival_rate"], rate), column
         assert matches(s["survival_wilson95"][0], lo) and matches(s["survival_wilson95"][1], hi)
+        rate, lo, hi = re.fullmatch(r"\**([\d.]+) \[([\d.]+), ([\d.]+)\]\**",
+                                    rows["held-out task done (1000 samples, exact law)"][i]).groups()
+        assert matches(s["task_rate"], rate), column
+        assert matches(s["task_wilson95"][0], lo) and matches(s["task_wilson95"][1], hi)
         assert matches(s["tracking_rms_mps"]["q50"], rows["median tracking RMS (m/s)"][i]), column
         assert matches(s["max_abs_pitch_deg"]["q95"], rows["95th-percentile max \\|θ\\| (°)"][i])
     alone = json.loads((RESULTS / "tune" / "heldout_paper" / "summary.json").read_text())
@@ -378,7 +382,7 @@ def test_tuning_table_and_figures_match_tune_summary_json():
         assert matches(max(r["max_abs_pitch_deg"] for r in runs_), peak), column
 
     text = section("tuning")
-    skipped, dropped = quoted(text, r"{N} steps skipped, {N} example dropped")
+    skipped, dropped = quoted(text, r"{N} steps skipped, {N} examples? dropped")
     assert (doc["skipped_steps"], doc["dropped_examples"]) == (int(skipped), int(dropped))
     smooth, exact = quoted(text, r"smooth loss {N}, exact {N}")
     assert matches(doc["relaxation_gap"]["smooth_loss"], smooth)
@@ -391,14 +395,17 @@ def test_tuning_table_and_figures_match_tune_summary_json():
                 for k in ("pathwise", "zeroth_order_exact")]
     assert all(matches(v, p) for v, p in zip(expected, printed)), printed
     budget, popsize, cma, grad, paper = quoted(
-        text, r"\({N} M simulated env-steps, population {N}\) reached a lower exact loss on a "
-              r"separate 16-example monitor batch: {N} against {N} for the gradient run and {N} "
-              r"for the paper's point")
+        text, r"\({N} M simulated env-steps, population {N}\) reached about the\s+same exact "
+              r"loss on a separate 16-example monitor batch: {N} against {N} for the gradient\s+"
+              r"run and {N} for the paper's point")
     assert matches(doc["cma_es_history"][-1]["env_steps"] / 1e6, budget)
     assert int(popsize) == 6
     m = doc["monitor_exact_loss"]
     assert matches(m["cma_es_best"], cma) and matches(m["gradient_tuned"], grad)
-    assert matches(m["paper_init"], paper) and m["cma_es_best"] < m["gradient_tuned"]
+    assert matches(m["paper_init"], paper)
+    # the page calls it a tie: within 1 % of each other on the 16-example monitor batch
+    assert abs(m["cma_es_best"] - m["gradient_tuned"]) < 0.01 * m["gradient_tuned"]
+    assert "i.e. a tie" in text
     assert stats["default"]["survived"] == 1000  # "still survives every held-out sample"
 
 
