@@ -45,9 +45,22 @@ from twipjax.dynamics.sensors import (
     push_history,
 )
 from twipjax.dynamics.surface import Surface
-from twipjax.optimize.gradient_estimators import stop_gradient_where
 
 FALL_ANGLE = math.radians(FALL_ANGLE_DEG)
+
+
+def stop_gradient_where(cut, tree):
+    """``tree`` with the gradient of its floating-point leaves stopped where ``cut`` (() bool,
+    traced) is true; forward values are unchanged and other leaves (flags, counters) pass. The
+    closed loop's cut primitive (:func:`simulate_reduce`'s ``gradient_cut``); the gradient
+    estimators of :mod:`twipjax.optimize.gradient_estimators` re-export it."""
+    def one(a):
+        a = jnp.asarray(a)
+        if not jnp.issubdtype(a.dtype, jnp.inexact):
+            return a
+        return jnp.where(cut, jax.lax.stop_gradient(a), a)
+
+    return jax.tree.map(one, tree)
 
 
 class Plant(NamedTuple):
@@ -479,7 +492,7 @@ def simulate_reduce(
     period on the accumulator so far; where it is true, reverse mode is cut there: the closed
     loop's whole carry (plant, controller, sensor and delay-line state) enters the period through
     ``stop_gradient``, so no cotangent flows back past it, while the forward values are unchanged
-    (:func:`twipjax.optimize.gradient_estimators.stop_gradient_where`). The reduction decides
+    (:func:`stop_gradient_where`). The reduction decides
     where (a window boundary, a contact switch) and adds what it wants at the cut (a terminal
     value): :func:`twipjax.optimize.tuning.example_loss` does both.
     """

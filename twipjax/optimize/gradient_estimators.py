@@ -64,6 +64,8 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from twipjax.sim import stop_gradient_where  # noqa: F401  (re-exported: the one cut primitive)
+
 KINDS = ("pathwise", "zeroth_order", "first_order", "alpha_order", "inverse_variance")
 """Estimator names accepted by :func:`estimate`."""
 
@@ -150,18 +152,6 @@ def inverse_variance_blend(zeroth_samples, first_samples):
     alpha = v0 / jnp.maximum(v0 + v1, jnp.finfo(jnp.result_type(v0)).tiny)
     return alpha * g1 + (1 - alpha) * g0, AlphaInfo(alpha, v0, v1, 1.96 * jnp.sqrt(v0),
                                                     jnp.linalg.norm(g1 - g0))
-
-
-def stop_gradient_where(cut, tree):
-    """``tree`` with the gradient of its floating-point leaves stopped where ``cut`` (() bool,
-    traced) is true; forward values are unchanged and other leaves (flags, counters) pass."""
-    def one(a):
-        a = jnp.asarray(a)
-        if not jnp.issubdtype(a.dtype, jnp.inexact):
-            return a
-        return jnp.where(cut, jax.lax.stop_gradient(a), a)
-
-    return jax.tree.map(one, tree)
 
 
 def window_end(k, window):
