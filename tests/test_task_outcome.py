@@ -211,3 +211,14 @@ def test_a_fixed_law_runs_through_the_sensor_tolerance_study(tmp_path, monkeypat
     for profile in ("acceleration", "deceleration"):
         assert doc["target"]["survival"]["stand_still"][profile]["task_done"] == 0
     assert "Task done below 0.5" in (tmp_path / "cliffs.md").read_text()
+
+
+def test_tuning_refuses_a_fixed_law_in_one_line(tmp_path):
+    """Nothing to tune: ``tune.py --controller`` on a law with no parameters stops with one line
+    naming the spec, before anything is compiled or written."""
+    script = load_script("tune", "experiments_tune_task")
+    with pytest.raises(SystemExit, match=r"standstill_law:STAND_STILL: the law has no parameters "
+                                         r"to tune") as stop:
+        script.main(["--out", str(tmp_path / "t"), "--controller", STANDSTILL, "--quick"])
+    assert "\n" not in str(stop.value)
+    assert not (tmp_path / "t" / "summary.json").exists()
