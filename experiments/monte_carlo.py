@@ -220,26 +220,20 @@ def chunk_layout(samples: int, chunk_size: int, n_devices: int, lanes: int = LAN
     return per_device, chunk, -(-samples // chunk)
 
 
-def survivors(outcomes: dict, names: list[str], valid: int) -> np.ndarray:
-    """Survivors per controller among the first ``valid`` samples of a chunk's outcomes (keyed by
-    Summary field), counted exactly as :func:`mc.summarize` counts them for summary.json."""
+def counts(outcomes: dict, names: list[str], valid: int) -> np.ndarray:
+    """(2, C): survivors and task outcomes per controller among the first ``valid`` samples of a
+    chunk's outcomes (keyed by Summary field), counted exactly as :func:`mc.summarize` counts them
+    for summary.json."""
     stats = mc.summarize({k: np.asarray(v)[:valid] for k, v in outcomes.items()}, names)
-    return np.array([stats[n]["survived"] for n in names], dtype=np.int64)
+    return np.array([[stats[n]["survived"] for n in names], [stats[n]["task_done"] for n in names]],
+                    dtype=np.int64)
 
 
-def live_postfix(names, survived, seen, tasks=None):
-    """The progress bar's live figures: survival (and, given ``tasks``, the task done, as
-    ``survival/task``) over the ``seen`` requested samples so far."""
-    if tasks is None:
-        return {"n": seen, **{n: f"{s / seen:.3f}" for n, s in zip(names, survived)}}
+def live_postfix(names, counted, seen):
+    """The progress bar's live figures: each law's survival and task done, ``survival/task``, over
+    the ``seen`` requested samples so far (``counted``: :func:`counts` summed)."""
     return {"n": seen, **{n: f"{s / seen:.3f}/{t / seen:.3f}"
-                          for n, s, t in zip(names, survived, tasks)}}
-
-
-def task_counts(outcomes: dict, names: list[str], valid: int) -> np.ndarray:
-    """Task outcomes per controller among the first ``valid`` samples (as :func:`mc.summarize`)."""
-    stats = mc.summarize({k: np.asarray(v)[:valid] for k, v in outcomes.items()}, names)
-    return np.array([stats[n]["task_done"] for n in names], dtype=np.int64)
+                          for n, s, t in zip(names, *counted)}}
 
 
 def config_hash(config):
@@ -452,8 +446,7 @@ def main(argv=None):
     # Every chunk of this process on disk is checked (SHA-256 of its arrays, its length) before
     # it is counted: a damaged one is reported and computed again, never used.
     done = []
-    survived = np.zeros(len(names), dtype=np.int64)
-    tasks = np.zeros(len(names), dtype=np.int64)
+    counted = np.zeros((2, len(names)), dtype=np.int64)  # survivors, task outcomes
     seen = 0
     for path in sorted(chunks_dir.glob("chunk_*.npz")):
         i = int(path.stem.split("_")[1])
@@ -466,13 +459,12 @@ def main(argv=None):
             path.unlink()
             continue
         done.append(i)
-        survived += survivors({k[4:]: z[k] for k in z if k.startswith("out_")}, names, valid(i))
-        tasks += task_counts({k[4:]: z[k] for k in z if k.startswith("out_")}, names, valid(i))
+        counted += counts({k[4:]: z[k] for k in z if k.startswith("out_")}, names, valid(i))
         seen += valid(i)
     bar = tqdm(total=len(mine), initial=len(done), unit="chunk",
                desc=f"monte_carlo[{cluster.process_id}]" if multi else "monte_carlo")
     if seen:
-        bar.set_postfix(live_postfix(names, survived, seen, tasks))
+        bar.set_postfix(live_postfix(names, counted, seen))
     run_time = 0.0
     new_samples = 0
     for ci in sorted(mine):
@@ -486,11 +478,10 @@ def main(argv=None):
         params, outcomes = jax.block_until_ready(run(idx_dev))
         run_time += time.time() - t0
         save_chunk(chunks_dir / f"chunk_{ci:06d}.npz", params, outcomes)
-        survived += survivors(outcomes._asdict(), names, valid(ci))
-        tasks += task_counts(outcomes._asdict(), names, valid(ci))
+        counted += counts(outcomes._asdict(), names, valid(ci))
         seen += valid(ci)
         new_samples += chunk
-        bar.set_postfix(live_postfix(names, survived, seen, tasks))
+        bar.set_postfix(live_postfix(names, counted, seen))
         bar.update()
     bar.close()
     if not multi:
